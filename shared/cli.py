@@ -1,1 +1,74 @@
-def main(): print("hi")
+"""The `teleop` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from .scenario import builtin
+
+    for name, s in builtin().items():
+        print(f"{name:20s} {s.description}")
+    return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from .offline import run_to_dir
+    from .scenario import load
+
+    scen = load(args.scenario)
+    out = Path(args.out or f"out/sim-{scen.name}")
+    doc = run_to_dir(scen, out, force_csv=args.force_csv, figure=not args.no_figure,
+                     recording=not args.no_recording)
+    keys = ("rms_error_m", "max_error_m", "rms_reference_m", "prediction_floor_rms_m", "rms_lag_m",
+            "floor_ratio", "stable", "spectral_radius")
+    print(json.dumps({k: doc[k] for k in keys}, indent=2))
+    print(f"wrote {out}/metrics.json" + ("" if args.no_figure else f", {out}/figure.png")
+          + ("" if args.no_recording else f", {out}/recording.rrd"))
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import main as bench_main
+
+    return bench_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleop", description="DGPC bilateral teleoperation over Zenoh")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("scenarios", help="list the built-in scenarios")
+    s.set_defaults(func=_cmd_scenarios)
+
+    s = sub.add_parser("sim", help="run a scenario offline (the paper reproduction)")
+    s.add_argument("--scenario", default="paper-1", help="built-in name or TOML file (default paper-1)")
+    s.add_argument("--out", type=Path, help="output folder (default out/sim-<scenario>)")
+    s.add_argument("--force-csv", type=Path, help="operator force CSV with columns t,F_h (s, N)")
+    s.add_argument("--no-figure", action="store_true")
+    s.add_argument("--no-recording", action="store_true")
+    s.set_defaults(func=_cmd_sim)
+
+    s = sub.add_parser("bench", help="benchmarks: DGPC step, whole paper-1 run")
+    s.add_argument("--repeat", type=int, default=20)
+    s.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"teleop {args.cmd}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,365 @@
+"""The Delayed Generalized Predictive Controller (section 4) with the Pi-free open loop (section 3).
+
+Structure (our reading of the paper; ambiguities and choices in docs/paper-choices.md):
+
+* Pi-free open loop, eq. (7) with y_s = x_s the Pi-free output: the global slave (4) is inverted
+  along the internal model's trajectory, u_s = M_s a + B_se v_hat + K_se y_hat, with a = gain * w.
+  Nominally this turns the slave into the double integrator (11), y_s'' = w_s; when the internal
+  model sits on the predicted master trajectory this *is* u_sref of (7).
+* Internal model structure (Morari): the model (11) runs inside the controller; y_p = y_s + e,
+  e = x_s(measured) - y_hat. All plant feedback enters through e, held constant over the horizon.
+* DGPC: CARIMA (14) of the double integrator; the master reference (15) predicted from the latest
+  master sample, with F_h held constant (the paper's assumption) and the master's felt force
+  F_e(.-h) taken from the slave's force history; cost (20); K_opt (29); receding horizon (30)-(31).
+
+Time frame ("application time" n, in samples): the command u_s(n) acts on the slave over
+[n, n+1). The latest master sample holds the master state at m0 = n - d (d = h / Ts). Two
+placements share everything but the slave information:
+* placement "slave" (our product): slave state fresh (e(n)), F_e known up to n.
+* placement "operator" (the paper's): the controller runs at the master, so the slave sample it
+  has is 2d old (e(n - 2d)); F_e(n-2d+1..n) is reconstructed with eqs. (9)-(10) from that state
+  and the commands already sent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from .models import DiscreteMech, MechParams, PlantParams, double_integrator, environment_force
+from .poly import Diophantine, solve_diophantine, ss_to_poly
+
+Placement = Literal["slave", "operator"]
+Scaling = Literal["per-sample", "si"]
+
+
+@dataclass(frozen=True)
+class DGPCConfig:
+    """Horizons and weights of cost (20), the design delay h and the sampling period Ts."""
+
+    Hw: int = 5
+    Hp: int = 10
+    Hu: int = 6
+    R: float = 0.25
+    Q: float = 1.0
+    h: float = 1.0
+    Ts: float = 0.05
+    scaling: Scaling = "per-sample"
+    placement: Placement = "slave"
+
+    @property
+    def d(self) -> int:
+        return round(self.h / self.Ts)
+
+    def validate(self) -> None:
+        problems = []
+        if not (self.Ts > 0 and np.isfinite(self.Ts)):
+            problems.append(f"Ts = {self.Ts!r} must be > 0")
+        elif abs(self.h / self.Ts - round(self.h / self.Ts)) > 1e-9 or self.h < 0:
+            problems.append(f"h = {self.h} s must be a non-negative multiple of Ts = {self.Ts} s")
+        if not (1 <= self.Hw <= self.Hp):
+            problems.append(f"need 1 <= Hw <= Hp (got Hw={self.Hw}, Hp={self.Hp})")
+        if not (1 <= self.Hu <= self.Hp):
+            problems.append(f"need 1 <= Hu <= Hp (got Hu={self.Hu}, Hp={self.Hp})")
+        if not self.R > 0:
+            problems.append(f"R = {self.R} must be > 0 (eq. 20 requires R(j) > 0)")
+        if not self.Q >= 0:
+            problems.append(f"Q = {self.Q} must be >= 0")
+        if self.scaling not in ("per-sample", "si"):
+            problems.append(f"scaling = {self.scaling!r}: use 'per-sample' or 'si'")
+        if self.placement not in ("slave", "operator"):
+            problems.append(f"placement = {self.placement!r}: use 'slave' or 'operator'")
+        if problems:
+            raise ValueError("invalid DGPC configuration: " + "; ".join(problems))
+
+    @property
+    def gain(self) -> float:
+        """a = gain * w. 'per-sample': w is an acceleration in m per sample^2 (notes, section 3)."""
+        return 1.0 / self.Ts**2 if self.scaling == "per-sample" else 1.0
+
+
+@dataclass
+class DGPCDesign:
+    """Everything that does not change from step to step: Diophantine solutions, the prediction
+    matrices of (27)-(28) and K_opt of (29)."""
+
+    cfg: DGPCConfig
+    model_params: PlantParams
+    model: DiscreteMech = field(init=False)
+    master: DiscreteMech = field(init=False)
+    slave_nominal: DiscreteMech = field(init=False)
+    dio_s: Diophantine = field(init=False)
+    dio_m: Diophantine = field(init=False)
+
+    def __post_init__(self) -> None:
+        c = self.cfg
+        c.validate()
+        self.model_params.validate()
+        d, Hw, Hp, Hu = c.d, c.Hw, c.Hp, c.Hu
+        self.rows = np.arange(Hw, Hp + 1)
+        Np = len(self.rows)
+        self.model = double_integrator(c.Ts, c.gain)
+        self.master = DiscreteMech.from_params(self.model_params.master, c.Ts)
+        self.slave_nominal = DiscreteMech.from_params(self.model_params.global_slave, c.Ts)
+        # CARIMA (14) of the slave model (11) and (15) of the master (1).
+        self.A_s, self.B_s = ss_to_poly(self.model.Ad, self.model.Bd, np.array([1.0, 0.0]))
+        self.A_m, self.B_m = ss_to_poly(self.master.Ad, self.master.Bd, np.array([1.0, 0.0]))
+        self.dio_s = solve_diophantine(self.A_s, self.B_s, Hp)      # (23)-(24)
+        self.dio_m = solve_diophantine(self.A_m, self.B_m, d + Hp)  # (21)-(22), C = 1
+
+        # Slave predictions (25) -> (28): Y_s = G_s w~ + I_2.
+        self.Gs = np.zeros((Np, Hu))
+        self.Fs = np.zeros((Np, 3))
+        self.Hs = np.zeros(Np)
+        for r, j in enumerate(self.rows):
+            g = self.dio_s.G[j - 1]
+            for col in range(min(j, Hu)):
+                self.Gs[r, col] = g[j - 1 - col]
+            self.Fs[r, : len(self.dio_s.F[j - 1])] = self.dio_s.F[j - 1]
+            if len(self.dio_s.H[j - 1]) != 1:
+                raise ArithmeticError("slave H_j expected of degree 0 for the double integrator")
+            self.Hs[r] = self.dio_s.H[j - 1][0]
+
+        # Master predictions (26) -> (27). Row 0 is i = d (the master "now", logged as x_m_pred),
+        # the following rows are i = d + Hw .. d + Hp.
+        self.m_rows = np.concatenate([[d], d + self.rows])
+        nm = len(self.m_rows)
+        gm = self.dio_m.G[d + Hp - 1]  # step-response coefficients, shared by every G_mj
+        self.Fm = np.zeros((nm, 3))
+        self.Hm = np.zeros(nm)
+        self.Gm_known = np.zeros((nm, d + Hp))
+        for r, i in enumerate(self.m_rows):
+            self.Fm[r, : len(self.dio_m.F[i - 1])] = self.dio_m.F[i - 1]
+            if len(self.dio_m.H[i - 1]) != 1:
+                raise ArithmeticError("master H_j expected of degree 0 for a 2nd-order ZOH model")
+            self.Hm[r] = self.dio_m.H[i - 1][0]
+            for col in range(i):
+                self.Gm_known[r, col] = gm[i - 1 - col]
+        # u_m(m0 + c) = F_h(held) - F_e(n - 2d + c): index into the F_e register (newest first),
+        # F_e held at F_e(n) past n (the part that depends on future moves is the coupling G_m).
+        self.fe_len = 2 * d + 1
+        self.fe_idx = np.clip(2 * d - np.arange(d + Hp), 0, None)
+
+        # Coupling G_m (27): future F_e(n+1 .. n+nc) depends on the moves when Hp > d + 1.
+        self.nc = max(0, Hp - 1 - d)
+        self.Gm = np.zeros((Np, Hu))
+        if self.nc:
+            self._build_coupling()
+        self.Theta = self.Gs + self.Gm
+        Qm = c.Q * np.eye(Np)
+        Rm = c.R * np.eye(Hu)
+        self.K_opt = np.linalg.solve(self.Theta.T @ Qm @ self.Theta + Rm, self.Theta.T @ Qm)  # (29)
+        self.k_dgpc = self.K_opt[0].copy()  # (30)
+
+        # Eqs. (9)-(10) for the operator placement: F_e(n-2d+i), i = 1..2d, from X_s(n-2d) and
+        # u_s(n-2d .. n-1) through the nominal global-slave model.
+        if c.placement == "operator" and d > 0:
+            Ad, Bd = self.slave_nominal.Ad, self.slave_nominal.Bd[:, 0]
+            ce = np.array([self.model_params.env.K, self.model_params.env.B])
+            n2 = 2 * d
+            self.est_phi = np.zeros((n2, 2))
+            self.est_psi = np.zeros((n2, n2))  # columns: u register newest first, u(n-1) .. u(n-2d)
+            P = np.eye(2)
+            powers = [np.eye(2)]
+            for _ in range(n2):
+                powers.append(Ad @ powers[-1])
+            for i in range(1, n2 + 1):
+                P = powers[i]
+                self.est_phi[i - 1] = ce @ P
+                for cc in range(i):  # u(n-2d+cc) -> register index 2d-1-cc
+                    self.est_psi[i - 1, n2 - 1 - cc] = ce @ (powers[i - 1 - cc] @ Bd)
+
+    def _build_coupling(self) -> None:
+        c, d, Hu, nc = self.cfg, self.cfg.d, self.cfg.Hu, self.nc
+        Ad, Bd = self.model.Ad, self.model.Bd[:, 0]
+        Ke, Be = self.model_params.env.K, self.model_params.env.B
+        # model state at n+i = Ad^i z + sum_{q<i} Ad^{i-1-q} Bd w(n+q); w(n+q) = w_prev + sum_{q'<=min(q,Hu-1)} dw
+        self.cp_z = np.zeros((nc, 2))      # F_e free part per unit model state
+        self.cp_w = np.zeros(nc)           # per unit w_prev
+        self.cp_e = np.full(nc, Ke)        # e enters the position prediction
+        cp_dw = np.zeros((nc, Hu))
+        ce = np.array([Ke, Be])
+        for i in range(1, nc + 1):
+            self.cp_z[i - 1] = ce @ np.linalg.matrix_power(Ad, i)
+            for q in range(i):
+                imp = ce @ (np.linalg.matrix_power(Ad, i - 1 - q) @ Bd)
+                self.cp_w[i - 1] += imp
+                cp_dw[i - 1, : min(q, Hu - 1) + 1] += imp
+        hm = self.master.pulse_response(d + c.Hp)
+        # u_m(n+d+i) = F_h - F_e(n+i): its deviation from the held value hits y_m(n+j), j >= d+1+i.
+        self.Cm = np.zeros((len(self.m_rows), nc))
+        for r, ii in enumerate(self.m_rows):
+            j = ii - d
+            for i in range(1, nc + 1):
+                lag = j - d - i
+                if lag >= 1:
+                    self.Cm[r, i - 1] = hm[lag - 1]
+        # Y_m = ... - Cm (F_e_hat - F_e(n)) and F_e_hat = free + cp_dw w~  =>  G_m = Cm[1:] cp_dw
+        self.cp_dw = cp_dw
+        self.Gm = self.Cm[1:] @ cp_dw
+
+    # ---- polynomial (R, T, W, D) form, eqs. (32)-(35) -------------------------------------------
+    def rtwd(self) -> dict[str, np.ndarray]:
+        """The DGPC as a fixed linear filter (slave placement, H_p <= d + 1):
+
+        D(z^-1) dw(n) = T(z^-1) y_m(m0) - R(z^-1) y_hat(n) - W e(n)
+                        + S_h(z^-1) F_h(m0-1) + S_f(z^-1) F_e,felt(m0-1) + S_e(z^-1) F_e(n)
+
+        R = k F_s (32), T = k F_m (33), W = k [1..1] (34), D = 1 + k H_s z^-1 (35), C = 1.
+        S_h, S_f, S_e carry the master input u_m = F_h - F_e(.-h), which the paper folds into (19).
+        Built from the Diophantine polynomials directly, row by row, as (32)-(35) are written.
+        """
+        if self.cfg.placement != "slave" or self.nc:
+            raise NotImplementedError("the R/T/W/D form is derived for the slave placement with Hp <= d+1")
+        d, k = self.cfg.d, self.k_dgpc
+        R = np.zeros(3)
+        T = np.zeros(3)
+        D = np.zeros(2)
+        D[0] = 1.0
+        S_h = np.zeros(2)
+        S_f = np.zeros(2)
+        S_e = np.zeros(self.fe_len)
+        gm = self.dio_m.G[d + self.cfg.Hp - 1]
+        for r, j in enumerate(self.rows):
+            Fs, Hs = self.dio_s.F[j - 1], self.dio_s.H[j - 1]
+            i = d + j
+            Fm, Hm = self.dio_m.F[i - 1], self.dio_m.H[i - 1]
+            R[: len(Fs)] += k[r] * Fs
+            D[1] += k[r] * Hs[0]
+            T[: len(Fm)] += k[r] * Fm
+            # H_m,i applied to du_m(m0-1) = (F_h - F_ef)(m0-1) - (F_h - F_ef)(m0-2)
+            S_h += k[r] * Hm[0] * np.array([1.0, -1.0])
+            S_f += k[r] * Hm[0] * np.array([-1.0, 1.0])
+            # G_m,i over the future increments du_m(m0+c), c = 0..i-1 (g0 multiplies du_m(m0+i-1))
+            for cc in range(i):
+                g = gm[i - 1 - cc]
+                if cc == 0:   # du_m(m0) = F_ef(m0-1) - F_e(n-2d)
+                    S_f[0] += k[r] * g
+                    S_e[self.fe_idx[0]] -= k[r] * g
+                else:         # du_m(m0+c) = -(F_e(n-2d+c) - F_e(n-2d+c-1))
+                    S_e[self.fe_idx[cc]] -= k[r] * g
+                    S_e[self.fe_idx[cc - 1]] += k[r] * g
+        W = np.array([k.sum()])
+        return {"R": R, "T": T, "W": W, "D": D, "S_h": S_h, "S_f": S_f, "S_e": S_e}
+
+
+@dataclass
+class StepOut:
+    u_s: float
+    w: float
+    dw: float
+    e: float
+    x_m_pred: float
+
+
+class DGPC:
+    """Run-time controller: one call per sampling period, explicit inputs, no clock.
+
+    Its memory is a set of shift registers (newest first) so that the whole closed loop is a
+    linear map on a flat state vector (see sim.closed_loop_poles).
+    """
+
+    REGS = ("ym", "um", "fh", "fef", "fe", "yhat", "vhat", "wprev", "dwprev", "us")
+
+    def __init__(self, design: DGPCDesign):
+        self.D = design
+        d = design.cfg.d
+        self.ym = np.zeros(3)       # y_m(m0), y_m(m0-1), y_m(m0-2)
+        self.um = np.zeros(2)       # u_m(m0-1), u_m(m0-2)
+        self.fh = np.zeros(1)       # F_h(m0-1)
+        self.fef = np.zeros(1)      # F_e felt at the master over step m0-1
+        self.fe = np.zeros(design.fe_len)   # F_e(n), ..., F_e(n-2d)
+        self.yhat = np.zeros(max(3, 2 * d + 1))  # internal model y_hat(n), y_hat(n-1), ...
+        self.vhat = np.zeros(1)
+        self.wprev = np.zeros(1)
+        self.dwprev = np.zeros(1)
+        self.us = np.zeros(2 * d if design.cfg.placement == "operator" else 0)  # u_s(n-1) .. u_s(n-2d)
+
+    # flat state for the linear closed-loop analysis
+    def pack(self) -> np.ndarray:
+        return np.concatenate([getattr(self, r) for r in self.REGS])
+
+    def unpack(self, vec: np.ndarray) -> int:
+        i = 0
+        for r in self.REGS:
+            a = getattr(self, r)
+            a[:] = vec[i : i + a.size]
+            i += a.size
+        return i
+
+    @staticmethod
+    def _push(reg: np.ndarray, value: float) -> None:
+        if reg.size:
+            reg[1:] = reg[:-1]
+            reg[0] = value
+
+    def step(self, x_m: float, F_h_prev: float, F_ef_prev: float, x_s: float, F_e_meas: float) -> StepOut:
+        """One control period at application time n.
+
+        x_m, F_h_prev, F_ef_prev: the latest master sample (state at m0 = n - d and the inputs of
+        step m0 - 1). Slave placement: x_s = x_s(n), F_e_meas = F_e(n); the operator placement
+        uses step_operator."""
+        self._push(self.ym, x_m)
+        self._push(self.um, F_h_prev - F_ef_prev)
+        self.fh[0] = F_h_prev
+        self.fef[0] = F_ef_prev
+        self._push(self.fe, F_e_meas)
+        e = x_s - self.yhat[0]
+        return self._solve(e)
+
+    def step_operator(self, x_m: float, F_h_prev: float, F_ef_prev: float,
+                      x_s_old: float, v_s_old: float) -> StepOut:
+        """Operator placement: the slave sample is of step n - 2d; F_e(n-2d+1..n) by (9)-(10)."""
+        D = self.D
+        d = D.cfg.d
+        self._push(self.ym, x_m)
+        self._push(self.um, F_h_prev - F_ef_prev)
+        self.fh[0] = F_h_prev
+        self.fef[0] = F_ef_prev
+        if d == 0:
+            self._push(self.fe, environment_force(D.model_params.env, x_s_old, v_s_old))
+            e = x_s_old - self.yhat[0]
+        else:
+            Xold = np.array([x_s_old, v_s_old])
+            est = D.est_phi @ Xold + D.est_psi @ self.us  # F_e(n-2d+1 .. n), eq. (9)-(10)
+            self.fe[: 2 * d] = est[::-1]
+            self.fe[2 * d] = environment_force(D.model_params.env, x_s_old, v_s_old)
+            e = x_s_old - self.yhat[2 * d]
+        return self._solve(e)
+
+    def free_responses(self, e: float) -> tuple[np.ndarray, np.ndarray]:
+        """I_2 of (28) (slave model + e) over j = Hw..Hp, and I_1 of (27): the master prediction at
+        i = d (now) followed by j = Hw..Hp, with F_h held and the known F_e(.-h)."""
+        D = self.D
+        ys_free = D.Fs @ self.yhat[:3] + D.Hs * self.dwprev[0] + e
+        U = self.fh[0] - self.fe[D.fe_idx]
+        dU = np.diff(U, prepend=self.um[0])
+        ym_all = D.Fm @ self.ym + D.Hm * (self.um[0] - self.um[1]) + D.Gm_known @ dU
+        if D.nc:
+            fe_free = D.cp_z @ np.array([self.yhat[0], self.vhat[0]]) + D.cp_w * self.wprev[0] + D.cp_e * e
+            ym_all = ym_all - D.Cm @ (fe_free - self.fe[0])
+        return ys_free, ym_all
+
+    def _solve(self, e: float) -> StepOut:
+        D = self.D
+        cfg = D.cfg
+        ys_free, ym_all = self.free_responses(e)
+        dw_seq = D.K_opt @ (ym_all[1:] - ys_free)     # (29)
+        dw = float(dw_seq[0])                          # (30)
+        w = self.wprev[0] + dw                         # (31)
+        a = cfg.gain * w
+        gs = D.model_params.global_slave
+        u_s = gs.M * a + gs.B * self.vhat[0] + gs.K * self.yhat[0]  # Pi-free inversion, eq. (7) with y'' = w
+        # advance the internal model (11)
+        y_next = self.yhat[0] + cfg.Ts * self.vhat[0] + 0.5 * cfg.Ts**2 * a
+        self.vhat[0] += cfg.Ts * a
+        self._push(self.yhat, y_next)
+        self.wprev[0] = w
+        self.dwprev[0] = dw
+        self._push(self.us, u_s)
+        return StepOut(u_s=u_s, w=w, dw=dw, e=e, x_m_pred=float(ym_all[0]))
+
+
+__all__ = ["DGPC", "DGPCConfig", "DGPCDesign", "MechParams", "PlantParams", "StepOut"]

@@ -1,0 +1,50 @@
+"""Tracking metrics of a run (offline or distributed), from recorded traces only."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .models import PlantParams
+from .sim import MasterPredictor
+
+
+def rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float("nan")
+
+
+def prediction_floor(x_m: np.ndarray, v_m: np.ndarray, F_h: np.ndarray, F_e_felt: np.ndarray,
+                     params: PlantParams, Ts: float, d: int) -> np.ndarray:
+    """x_hat_m(n | data up to n - d, F_h held): the notes' prediction floor, section 2.
+
+    Independent of the controller's polynomial predictor: state-space propagation of the true master
+    from X_m(n-d) with the latest known force F_h(n-d-1) held and the forces actually felt."""
+    N = len(x_m)
+    pred = MasterPredictor(params, Ts, d)
+    out = np.zeros(N)
+    for n in range(N):
+        m0 = n - d
+        if m0 < 0:
+            continue  # nothing known yet: the prediction is the zero initial condition
+        F_held = F_h[m0 - 1] if m0 >= 1 else 0.0
+        out[n] = pred.predict(np.array([x_m[m0], v_m[m0]]), F_held, F_e_felt[m0:n])[0]
+    return out
+
+
+def tracking_metrics(traces: dict[str, np.ndarray], params: PlantParams, Ts: float, d_true: int) -> dict:
+    x_m, x_s = traces["x_m"], traces["x_s"]
+    err = x_s - x_m
+    floor = prediction_floor(x_m, traces["v_m"], traces["F_h"], traces["F_e_felt"], params, Ts, d_true)
+    lagged = np.concatenate([np.zeros(d_true), x_m[: len(x_m) - d_true]])
+    return {
+        "rms_error_m": rms(err),
+        "max_error_m": float(np.max(np.abs(err))),
+        "rms_reference_m": rms(x_m),
+        "prediction_floor_rms_m": rms(x_m - floor),
+        "rms_lag_m": rms(x_m - lagged),
+    }
+
+
+def poles_summary(poles: np.ndarray) -> dict:
+    mags = np.sort(np.abs(poles))[::-1]
+    return {"stable": bool(mags[0] < 1.0), "spectral_radius": float(mags[0]),
+            "closed_loop_poles_abs": [round(float(m), 6) for m in mags]}

@@ -1,0 +1,168 @@
+"""Scenarios: built-in by name, or a TOML file (see docs/scenarios.md)."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from .dgpc import DGPCConfig
+from .forces import ForceProfile
+from .models import MechParams, PlantParams
+
+Controller = Literal["dgpc", "pd", "openloop"]
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """Baseline: slave PD on the delayed master position and velocity (no prediction)."""
+
+    Kp: float = 60.0
+    Kd: float = 20.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    duration: float = 40.0
+    dgpc: DGPCConfig = field(default_factory=DGPCConfig)
+    plant: PlantParams = field(default_factory=PlantParams)   # the true plants
+    model: PlantParams = field(default_factory=PlantParams)   # the controller's model of them
+    delay_ms: float = 1.0   # true master -> slave delay (s)
+    delay_sm: float = 1.0   # true slave -> master delay (s)
+    controller: Controller = "dgpc"
+    force: ForceProfile = field(default_factory=lambda: ForceProfile.named("paper"))
+    pd: PDGains = field(default_factory=PDGains)
+
+    @property
+    def Ts(self) -> float:
+        return self.dgpc.Ts
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration / self.Ts)
+
+    def samples(self, delay: float) -> int:
+        return round(delay / self.Ts)
+
+    def validate(self) -> None:
+        self.dgpc.validate()
+        self.plant.validate()
+        self.model.validate()
+        problems = []
+        if not self.duration > 0:
+            problems.append(f"duration = {self.duration} must be > 0")
+        for name in ("delay_ms", "delay_sm"):
+            v = getattr(self, name)
+            if v < 0 or abs(v / self.Ts - round(v / self.Ts)) > 1e-9:
+                problems.append(f"{name} = {v} s must be a non-negative multiple of Ts = {self.Ts} s")
+        if self.controller not in ("dgpc", "pd", "openloop"):
+            problems.append(f"controller = {self.controller!r}: use dgpc, pd or openloop")
+        if problems:
+            raise ValueError(f"scenario {self.name!r}: " + "; ".join(problems))
+
+
+def _paper1() -> Scenario:
+    return Scenario("paper-1", "Paper simulation 1: h = 1 s both ways, (Hw,Hp,Hu,R,Q) = (5,10,6,0.25,1)")
+
+
+def builtin() -> dict[str, Scenario]:
+    p1 = _paper1()
+    nominal = PlantParams()
+    s = {
+        "paper-1": p1,
+        "paper-2": replace(p1, name="paper-2", dgpc=replace(p1.dgpc, R=1.0), delay_ms=2.0, delay_sm=2.0,
+                           description="Paper simulation 2: true delays 2 s, controller designed for 1 s, "
+                                       "(5,10,6,1,1)"),
+        "model-error-plus": replace(p1, name="model-error-plus", plant=nominal.scaled_slave(1.5, 1.5),
+                                    description="True slave mass and damping +50 % of the controller's model"),
+        "model-error-minus": replace(p1, name="model-error-minus", plant=nominal.scaled_slave(0.5, 0.5),
+                                     description="True slave mass and damping -50 % of the controller's model"),
+        "paper-1-operator": replace(p1, name="paper-1-operator",
+                                    dgpc=replace(p1.dgpc, placement="operator"),
+                                    description="paper-1 with the paper's placement: DGPC at the operator"),
+        "paper-1-pd": replace(p1, name="paper-1-pd", controller="pd",
+                              description="Baseline: slave PD tracking the delayed master (no prediction)"),
+        "paper-1-openloop": replace(p1, name="paper-1-openloop", controller="openloop",
+                                    description="Baseline: Pi-free open loop (7) alone, no DGPC"),
+        "fast": replace(p1, name="fast", duration=8.0, dgpc=replace(p1.dgpc, h=0.25), delay_ms=0.25,
+                        delay_sm=0.25, force=ForceProfile.named("sine"),
+                        description="Short run for tests: h = 0.25 s, sine force"),
+    }
+    return s
+
+
+_TOP = {"name", "description", "duration", "delay_ms", "delay_sm", "controller", "base", "dgpc", "plant",
+        "model", "force", "pd"}
+
+
+def _take(table: dict[str, Any], cls: type, where: str, base: Any) -> Any:
+    allowed = {f.name for f in fields(cls)}
+    unknown = set(table) - allowed
+    if unknown:
+        raise ValueError(f"scenario TOML [{where}]: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
+    return replace(base, **table)
+
+
+def _plant(table: dict[str, Any], where: str, base: PlantParams) -> PlantParams:
+    out = base
+    for part, values in table.items():
+        if part not in ("master", "slave", "env"):
+            raise ValueError(f"scenario TOML [{where}]: unknown section {part!r}; use master, slave or env")
+        out = replace(out, **{part: _take(values, MechParams, f"{where}.{part}", getattr(out, part))})
+    return out
+
+
+def from_toml(path: str | Path) -> Scenario:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"scenario file {path}: cannot read ({exc.strerror})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"scenario file {path}: not valid TOML ({exc})") from exc
+    unknown = set(data) - _TOP
+    if unknown:
+        raise ValueError(f"scenario file {path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_TOP)}")
+    base_name = data.get("base", "paper-1")
+    scen = builtin().get(base_name)
+    if scen is None:
+        raise ValueError(f"scenario file {path}: base = {base_name!r} is not a built-in scenario")
+    scen = replace(scen, name=data.get("name", path.stem), description=data.get("description", ""))
+    for key in ("duration", "delay_ms", "delay_sm", "controller"):
+        if key in data:
+            scen = replace(scen, **{key: data[key]})
+    if "dgpc" in data:
+        scen = replace(scen, dgpc=_take(data["dgpc"], DGPCConfig, "dgpc", scen.dgpc))
+    if "pd" in data:
+        scen = replace(scen, pd=_take(data["pd"], PDGains, "pd", scen.pd))
+    if "plant" in data:
+        scen = replace(scen, plant=_plant(data["plant"], "plant", scen.plant))
+    if "model" in data:
+        scen = replace(scen, model=_plant(data["model"], "model", scen.model))
+    if "force" in data:
+        f = data["force"]
+        if set(f) - {"profile", "csv"} or len(f) != 1:
+            raise ValueError(f"scenario file {path}: [force] takes exactly one of profile = NAME or csv = FILE")
+        if "csv" in f:
+            csv_path = Path(f["csv"])
+            scen = replace(scen, force=ForceProfile.from_csv(csv_path if csv_path.is_absolute()
+                                                             else path.parent / csv_path))
+        else:
+            scen = replace(scen, force=ForceProfile.named(f["profile"]))
+    scen.validate()
+    return scen
+
+
+def load(name_or_path: str) -> Scenario:
+    """A built-in name, or a path to a TOML file."""
+    b = builtin()
+    if name_or_path in b:
+        scen = b[name_or_path]
+        scen.validate()
+        return scen
+    if name_or_path.endswith(".toml") or Path(name_or_path).exists():
+        return from_toml(name_or_path)
+    raise ValueError(f"unknown scenario {name_or_path!r}: use one of {sorted(b)} or a .toml file")

@@ -1,0 +1,273 @@
+"""Step-indexed blocks of the teleoperation loop and the offline simulator that composes them.
+
+One sampling period n (every block, every process):
+  operator: takes the slave sample of state n - d_sm (F_e felt = F_e(n - d_sm)),
+            u_m(n) = F_h(n) - F_e,felt(n), integrates (1) to n+1, emits the master sample of state n+1
+            carrying (x_m, v_m)(n+1) and the inputs of step n (F_h(n), F_e,felt(n)).
+  slave:    takes the master sample of state n - d_ms, F_e(n) from (3), control u_s(n),
+            integrates (4) to n+1, emits the slave sample of state n+1 carrying (x_s, v_s, F_e)(n+1), u_s(n).
+The distributed processes run these very blocks; only the delay lines are replaced by the network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dgpc import DGPC, DGPCDesign, StepOut
+from .models import DiscreteMech, PlantParams, environment_force
+from .scenario import Scenario
+
+MS_WIDTH = 4  # master sample: x_m, v_m, F_h(prev step), F_e felt(prev step)
+SS_WIDTH = 4  # slave sample: x_s, v_s, F_e, u_s(prev step)
+
+
+class MasterStation:
+    """Master device (1) under the operator force, feeling the environment force."""
+
+    def __init__(self, params: PlantParams, Ts: float):
+        self.model = DiscreteMech.from_params(params.master, Ts)
+        self.X = np.zeros(2)
+
+    def step(self, F_h: float, F_e_felt: float) -> np.ndarray:
+        self.X = self.model.step(self.X, F_h - F_e_felt)
+        return np.array([self.X[0], self.X[1], F_h, F_e_felt])
+
+
+class MasterPredictor:
+    """State-space prediction of the master d steps ahead with F_h held (the notes' prediction floor,
+    the open-loop baseline and the concealment of missing master samples all use it)."""
+
+    def __init__(self, params: PlantParams, Ts: float, d: int):
+        m = DiscreteMech.from_params(params.master, Ts)
+        self.M = params.master
+        self.d = d
+        self.phi = np.linalg.matrix_power(m.Ad, d)
+        self.psi = np.zeros((2, d))  # column c multiplies u_m(m0 + c)
+        for c in range(d):
+            self.psi[:, c] = np.linalg.matrix_power(m.Ad, d - 1 - c) @ m.Bd[:, 0]
+
+    def predict(self, X0: np.ndarray, F_h_held: float, F_e_felt: np.ndarray) -> np.ndarray:
+        """X_m(m0 + d) from X_m(m0), with u_m(m0 + c) = F_h_held - F_e_felt[c], c = 0..d-1."""
+        return self.phi @ X0 + self.psi @ (F_h_held - F_e_felt)
+
+
+class SlavePlant:
+    """Global slave (4); F_e from (3)."""
+
+    def __init__(self, params: PlantParams, Ts: float):
+        self.params = params
+        self.model = DiscreteMech.from_params(params.global_slave, Ts)
+        self.X = np.zeros(2)
+
+    @property
+    def F_e(self) -> float:
+        return environment_force(self.params.env, self.X[0], self.X[1])
+
+    def step(self, u_s: float) -> np.ndarray:
+        self.X = self.model.step(self.X, u_s)
+        return np.array([self.X[0], self.X[1], self.F_e, u_s])
+
+
+class PDController:
+    """Baseline: u_s = Kp (x_m(n-d) - x_s) + Kd (v_m(n-d) - v_s)."""
+
+    REGS: tuple[str, ...] = ()
+
+    def __init__(self, Kp: float, Kd: float):
+        self.Kp, self.Kd = Kp, Kd
+
+    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray) -> StepOut:
+        u = self.Kp * (ms[0] - X_s[0]) + self.Kd * (ms[1] - X_s[1])
+        return StepOut(u_s=u, w=np.nan, dw=np.nan, e=np.nan, x_m_pred=ms[0])
+
+    def pack(self) -> np.ndarray:
+        return np.zeros(0)
+
+    def unpack(self, vec: np.ndarray) -> int:
+        return 0
+
+
+class OpenLoopController:
+    """Baseline: the Pi-free open loop (7) alone, u_s = M_s a_m + B_se v_m + K_se x_m at the predicted
+    master state h ahead (F_h held, F_e felt from the slave's own force history)."""
+
+    REGS = ("fe",)
+
+    def __init__(self, model: PlantParams, Ts: float, d: int):
+        self.pred = MasterPredictor(model, Ts, d)
+        self.model = model
+        self.d = d
+        self.fe = np.zeros(2 * d + 1)  # F_e(n) .. F_e(n-2d)
+
+    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray) -> StepOut:
+        d = self.d
+        self.fe[1:] = self.fe[:-1]
+        self.fe[0] = F_e
+        felt = self.fe[2 * d : d : -1] if d else np.zeros(0)  # F_e(n-2d .. n-d-1) = felt at m0 .. n-1
+        Xp = self.pred.predict(ms[:2], ms[2], felt)
+        m, gs = self.model.master, self.model.global_slave
+        a = (ms[2] - self.fe[d] - m.B * Xp[1] - m.K * Xp[0]) / m.M  # (8) at the predicted state
+        u = gs.M * a + gs.B * Xp[1] + gs.K * Xp[0]                   # (7)
+        return StepOut(u_s=u, w=a, dw=np.nan, e=np.nan, x_m_pred=Xp[0])
+
+    def pack(self) -> np.ndarray:
+        return self.fe.copy()
+
+    def unpack(self, vec: np.ndarray) -> int:
+        self.fe[:] = vec[: self.fe.size]
+        return self.fe.size
+
+
+class DGPCController:
+    """Adapter of dgpc.DGPC to the loop; the placement decides which slave data it sees."""
+
+    def __init__(self, design: DGPCDesign):
+        self.c = DGPC(design)
+        self.placement = design.cfg.placement
+
+    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray) -> StepOut:
+        if self.placement == "slave":
+            return self.c.step(ms[0], ms[2], ms[3], X_s[0], F_e)
+        return self.c.step_operator(ms[0], ms[2], ms[3], ss_old[0], ss_old[1])
+
+    def pack(self) -> np.ndarray:
+        return self.c.pack()
+
+    def unpack(self, vec: np.ndarray) -> int:
+        return self.c.unpack(vec)
+
+
+def make_controller(scen: Scenario):
+    d = scen.dgpc.d
+    if scen.controller == "pd":
+        return PDController(scen.pd.Kp, scen.pd.Kd)
+    if scen.controller == "openloop":
+        return OpenLoopController(scen.model, scen.Ts, d)
+    return DGPCController(DGPCDesign(scen.dgpc, scen.model))
+
+
+class Loop:
+    """The whole teleoperation loop with constant delay lines: the offline simulator."""
+
+    def __init__(self, scen: Scenario):
+        scen.validate()
+        self.scen = scen
+        self.d_ms = scen.samples(scen.delay_ms)
+        self.d_sm = scen.samples(scen.delay_sm)
+        self.master = MasterStation(scen.plant, scen.Ts)
+        self.slave = SlavePlant(scen.plant, scen.Ts)
+        self.ctrl = make_controller(scen)
+        # register of emitted samples, newest first: row 0 = state n (emitted during step n-1)
+        self.ms_reg = np.zeros((self.d_ms + 1, MS_WIDTH))
+        # the operator placement needs the slave sample of state n - d_sm - d_ms
+        self.ss_reg = np.zeros((self.d_sm + self.d_ms + 1, SS_WIDTH))
+
+    def step(self, F_h: float) -> tuple[StepOut, float, float]:
+        ms = self.ms_reg[self.d_ms]
+        F_e = self.slave.F_e
+        out = self.ctrl.control(ms, self.slave.X, F_e, self.ss_reg[self.d_sm + self.d_ms])
+        F_e_felt = self.ss_reg[self.d_sm][2]
+        new_ms = self.master.step(F_h, F_e_felt)
+        new_ss = self.slave.step(out.u_s)
+        self.ms_reg[1:] = self.ms_reg[:-1]
+        self.ms_reg[0] = new_ms
+        self.ss_reg[1:] = self.ss_reg[:-1]
+        self.ss_reg[0] = new_ss
+        return out, F_e, F_e_felt
+
+    # flat state: the loop is linear, so its one-step map with F_h = 0 is a matrix
+    def pack(self) -> np.ndarray:
+        return np.concatenate([self.master.X, self.slave.X, self.ms_reg.ravel(), self.ss_reg.ravel(),
+                               self.ctrl.pack()])
+
+    def unpack(self, vec: np.ndarray) -> None:
+        i = 0
+        self.master.X = vec[0:2].copy()
+        self.slave.X = vec[2:4].copy()
+        i = 4
+        n = self.ms_reg.size
+        self.ms_reg[:] = vec[i : i + n].reshape(self.ms_reg.shape)
+        i += n
+        n = self.ss_reg.size
+        self.ss_reg[:] = vec[i : i + n].reshape(self.ss_reg.shape)
+        i += n
+        i += self.ctrl.unpack(vec[i:])
+        if i != vec.size:
+            raise ValueError("state vector size mismatch")
+
+
+def closed_loop_matrix(scen: Scenario) -> np.ndarray:
+    """One-step map of the complete loop (master, delays, controller, slave) at F_h = 0."""
+    loop = Loop(scen)
+    n = loop.pack().size
+    A = np.zeros((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = 1.0
+        loop.unpack(e)
+        loop.step(0.0)
+        A[:, i] = loop.pack()
+    return A
+
+
+def closed_loop_poles(scen: Scenario) -> np.ndarray:
+    return np.linalg.eigvals(closed_loop_matrix(scen))
+
+
+class UnstableTuning(ValueError):
+    pass
+
+
+def check_stability(scen: Scenario, margin: float = 1e-6) -> np.ndarray:
+    """Start-up check on the *nominal* loop (true plant = controller model, true delay = design h).
+    Refuses a tuning whose closed loop has a pole on or outside the unit circle."""
+    from dataclasses import replace
+
+    nominal = replace(scen, plant=scen.model, delay_ms=scen.dgpc.h, delay_sm=scen.dgpc.h)
+    poles = closed_loop_poles(nominal)
+    rho = float(np.max(np.abs(poles)))
+    if rho >= 1.0 - margin:
+        c = scen.dgpc
+        raise UnstableTuning(
+            f"scenario {scen.name!r}: the nominal closed loop is unstable (largest |pole| = {rho:.4f} >= 1) "
+            f"with (Hw, Hp, Hu, R, Q) = ({c.Hw}, {c.Hp}, {c.Hu}, {c.R}, {c.Q}) and scaling {c.scaling!r}; "
+            "with scaling 'si' the paper's weights are far too light on the moves: use scaling = 'per-sample' "
+            "or retune R / Hp (docs/paper-choices.md, section 3)")
+    return poles
+
+
+@dataclass
+class SimResult:
+    scen: Scenario
+    t: np.ndarray
+    traces: dict[str, np.ndarray]
+    poles: np.ndarray
+
+
+def simulate(scen: Scenario, check: bool = True) -> SimResult:
+    if check and scen.controller == "dgpc":
+        check_stability(scen)
+    loop = Loop(scen)
+    N = scen.steps
+    t = np.arange(N) * scen.Ts
+    F_h = scen.force(t)
+    names = ("x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "F_e_felt", "u_s", "w", "dw", "e", "x_m_pred")
+    tr = {k: np.empty(N) for k in names}
+    for n in range(N):
+        X_m, X_s = loop.master.X, loop.slave.X
+        tr["x_m"][n], tr["v_m"][n] = X_m
+        tr["x_s"][n], tr["v_s"][n] = X_s
+        out, F_e, F_e_felt = loop.step(F_h[n])
+        tr["F_h"][n] = F_h[n]
+        tr["F_e"][n] = F_e
+        tr["F_e_felt"][n] = F_e_felt
+        tr["u_s"][n] = out.u_s
+        tr["w"][n] = out.w
+        tr["dw"][n] = out.dw
+        tr["e"][n] = out.e
+        tr["x_m_pred"][n] = out.x_m_pred
+    tr["error"] = tr["x_s"] - tr["x_m"]
+    poles = closed_loop_poles(scen)
+    return SimResult(scen, t, tr, poles)
