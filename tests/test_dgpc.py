@@ -1,0 +1,213 @@
+"""The DGPC against independent constructions: state-space predictions, a numerical minimiser of
+cost (20), and the polynomial R/T/W/D form."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from teleop.shared.dgpc import DGPC, DGPCConfig, DGPCDesign
+from teleop.shared.models import DiscreteMech, PlantParams
+from teleop.shared.scenario import builtin
+from teleop.shared.sim import Loop, UnstableTuning, check_stability
+
+
+def test_slave_prediction_matrices_equal_state_space():
+    """G_s, F_s, H_s of (25)/(28) reproduce a state-space simulation of the model (11)."""
+    design = DGPCDesign(DGPCConfig(), PlantParams())
+    m = design.model
+    rng = np.random.default_rng(1)
+    # a consistent model history driven by random w
+    w = rng.normal(size=50) * 1e-3
+    X = np.zeros(2)
+    ys = []
+    for wk in w:
+        ys.append(X[0])
+        X = m.step(X, wk)
+    y_hist = np.array(ys[::-1])  # y(k-1)... ; now X = state at k
+    y_hist = np.concatenate([[X[0]], y_hist])
+    dw_prev = w[-1] - w[-2]
+    dw_future = rng.normal(size=design.cfg.Hu) * 1e-3
+    poly = design.Fs @ y_hist[:3] + design.Hs * dw_prev + design.Gs @ dw_future
+    # state-space: continue from X with w(k+c) = w(k-1) + cumsum(dw)
+    wf = w[-1] + np.cumsum(np.concatenate([dw_future, np.zeros(design.cfg.Hp)]))
+    Xs = X.copy()
+    traj = []
+    for c in range(design.cfg.Hp):
+        Xs = m.step(Xs, wf[c])
+        traj.append(Xs[0])
+    ss = np.array(traj)[design.rows - 1]
+    np.testing.assert_allclose(poly, ss, rtol=0, atol=1e-13)
+
+
+def test_step_response_coefficients():
+    design = DGPCDesign(DGPCConfig(), PlantParams())
+    g_model = design.model.step_response(design.cfg.Hp)
+    np.testing.assert_allclose(design.dio_s.G[-1], g_model, atol=1e-15)
+    gm = DiscreteMech.from_params(PlantParams().master, 0.05).step_response(30)
+    np.testing.assert_allclose(design.dio_m.G[-1], gm, atol=1e-14)
+
+
+def _loop_at(scen, n):
+    loop = Loop(scen)
+    t = np.arange(n) * scen.Ts
+    F = scen.force(t)
+    hist = {"x_m": [], "v_m": [], "F_h": [], "F_e_felt": [], "F_e": []}
+    for k in range(n):
+        hist["x_m"].append(loop.master.X[0])
+        hist["v_m"].append(loop.master.X[1])
+        hist["F_h"].append(F[k])
+        _, F_e, F_ef = loop.step(F[k])
+        hist["F_e"].append(F_e)
+        hist["F_e_felt"].append(F_ef)
+    return loop, {k: np.array(v) for k, v in hist.items()}
+
+
+def _state_space_cost(scen, ctrl: DGPC, hist, n, X_m0, e):
+    """Cost (20) evaluated by simulating the internal model, F_e (3) and the master (1) forward
+    in state space: independent of the polynomial predictions."""
+    design = ctrl.D
+    cfg = design.cfg
+    d, Hp, Hu = cfg.d, cfg.Hp, cfg.Hu
+    env = design.model_params.env
+    master = DiscreteMech.from_params(design.model_params.master, cfg.Ts)
+    F_h_held = hist["F_h"][n - d - 1]
+    Fe_known = {i: hist["F_e"][i] if i >= 0 else 0.0 for i in range(n - 2 * d - 1, n)}
+    # at the time of the step the F_e register also holds F_e(n), which the loop has not recorded yet
+    Fe_known[n] = ctrl.fe[0]
+
+    def residuals(dw):
+        dw_full = np.concatenate([dw, np.zeros(Hp)])
+        w = ctrl.wprev[0] + np.cumsum(dw_full)
+        X = np.array([ctrl.yhat[0], ctrl.vhat[0]])
+        ys, Fe = [], dict(Fe_known)
+        for c in range(Hp):
+            X = design.model.step(X, w[c])
+            ys.append(X[0] + e)
+            Fe[n + c + 1] = env.K * (X[0] + e) + env.B * X[1]
+        Xm = X_m0.copy()
+        ym = {}
+        for c in range(d + Hp):
+            j = n - d + c
+            Xm = master.step(Xm, F_h_held - Fe[j - d])
+            ym[j + 1] = Xm[0]
+        out = [np.sqrt(cfg.R) * dw]
+        out.append([np.sqrt(cfg.Q) * (ys[jj - 1] - ym[n + jj]) for jj in range(cfg.Hw, Hp + 1)])
+        return np.concatenate(out)
+
+    return residuals
+
+
+@pytest.mark.parametrize("scenario,overrides", [
+    ("paper-1", {}),
+    ("paper-1", {"Hp": 30, "Hw": 1, "Hu": 8}),      # Hp > d + 1: the coupling G_m of (27) is active
+    ("paper-2", {}),
+])
+def test_kopt_first_move_equals_numerical_minimiser(scenario, overrides):
+    base = builtin()[scenario]
+    scen = replace(base, dgpc=replace(base.dgpc, **overrides))
+    n = 300
+    loop, hist = _loop_at(scen, n)
+    ctrl = loop.ctrl.c
+    d = scen.dgpc.d
+    if overrides.get("Hp", 10) > d + 1:
+        assert np.abs(ctrl.D.Gm).max() > 1e-8
+    # feed step n by hand, exactly as the loop would
+    dm = scen.samples(scen.delay_ms)
+    ms = loop.ms_reg[dm]
+    X_m0 = ms[:2].copy()
+    e_in = loop.slave.X[0] - ctrl.yhat[0]
+    ctrl._push(ctrl.ym, ms[0])
+    ctrl._push(ctrl.um, ms[2] - ms[3])
+    ctrl.fh[0], ctrl.fef[0] = ms[2], ms[3]
+    ctrl._push(ctrl.fe, loop.slave.F_e)
+    ys_free, ym_all = ctrl.free_responses(e_in)
+    dw_closed = ctrl.D.K_opt @ (ym_all[1:] - ys_free)
+    hist_believed = dict(hist)
+    if dm != d:
+        # the controller believes the sample is d old: rebuild the history it believes in
+        hist_believed["F_h"] = hist["F_h"].copy()
+        hist_believed["F_h"][n - d - 1] = ms[2]
+    resid = _state_space_cost(scen, ctrl, hist_believed, n, X_m0, e_in)
+    s = 1e-4  # moves are ~1e-5 m/sample^2: scale the unknowns so the tolerances mean something
+
+    def cost(x):
+        return 0.5 * np.sum(resid(x * s) ** 2) / s**2
+
+    # Gauss-Newton on the numerically differentiated state-space residual (exact: (20) is quadratic)
+    r0 = resid(np.zeros(scen.dgpc.Hu))
+    Jac = np.column_stack([(resid(col * s) - r0) / s for col in np.eye(scen.dgpc.Hu)])
+    x_gn = np.linalg.lstsq(Jac, -r0, rcond=None)[0]
+    assert np.abs(dw_closed).max() > 1e-7
+    np.testing.assert_allclose(x_gn, dw_closed, rtol=0, atol=1e-8 * np.abs(dw_closed).max())
+    # the same residual, seen by the polynomial route: Theta and I_1 - I_2 of (27)-(29)
+    np.testing.assert_allclose(Jac[scen.dgpc.Hu:], ctrl.D.Theta * np.sqrt(scen.dgpc.Q), atol=1e-9)
+    # a general-purpose minimiser lands on the same cost and, loosely, the same first move
+    bfgs = minimize(cost, np.zeros(scen.dgpc.Hu), method="BFGS", options={"gtol": 1e-12})
+    assert cost(dw_closed / s) <= bfgs.fun * (1 + 1e-9)
+    assert bfgs.x[0] * s == pytest.approx(dw_closed[0], rel=2e-2)
+
+
+def test_rtwd_form_gives_the_same_control_sequence():
+    scen = builtin()["paper-1"]
+    loop = Loop(scen)
+    design = loop.ctrl.c.D
+    poly = design.rtwd()
+    d = scen.dgpc.d
+    N = 600
+    F = scen.force(np.arange(N) * scen.Ts)
+    rec = {k: np.zeros(N) for k in ("dw", "ym", "yhat", "e", "fh", "fef", "fe")}
+    for n in range(N):
+        ctrl = loop.ctrl.c
+        rec["yhat"][n] = ctrl.yhat[0]
+        ms = loop.ms_reg[d]
+        rec["ym"][n], rec["fh"][n], rec["fef"][n] = ms[0], ms[2], ms[3]
+        rec["fe"][n] = loop.slave.F_e
+        out, _, _ = loop.step(F[n])
+        rec["dw"][n], rec["e"][n] = out.dw, out.e
+
+    def filt(p, x, n):
+        return sum(p[i] * (x[n - i] if n - i >= 0 else 0.0) for i in range(len(p)))
+
+    dw_poly = np.zeros(N)
+    for n in range(N):
+        rhs = (filt(poly["T"], rec["ym"], n) - filt(poly["R"], rec["yhat"], n) - poly["W"][0] * rec["e"][n]
+               + filt(poly["S_h"], rec["fh"], n) + filt(poly["S_f"], rec["fef"], n) + filt(poly["S_e"], rec["fe"], n))
+        dw_poly[n] = rhs - poly["D"][1] * (dw_poly[n - 1] if n else 0.0)
+    assert np.abs(rec["dw"]).max() > 1e-4
+    np.testing.assert_allclose(dw_poly, rec["dw"], rtol=0, atol=1e-9 * np.abs(rec["dw"]).max())
+
+
+def test_unstable_tuning_is_refused_with_a_clear_message():
+    base = builtin()["paper-1"]
+    bad = replace(base, dgpc=replace(base.dgpc, scaling="si", R=1.0))
+    with pytest.raises(UnstableTuning, match=r"largest \|pole\| = 1\.02"):
+        check_stability(bad)
+    poles = check_stability(base)
+    assert np.abs(poles).max() < 0.99
+
+
+def test_notes_scaling_claims():
+    """Notes section 3: SI scaling with R = 0.25 puts poles near |z| = 1, R = 1 is unstable."""
+    from teleop.shared.sim import closed_loop_poles
+
+    base = builtin()["paper-1"]
+    si = replace(base, dgpc=replace(base.dgpc, scaling="si"))
+    assert 0.995 < np.abs(closed_loop_poles(si)).max() < 1.0
+    # the controller's own poles (without the slave plant's open-loop poles, which IMC keeps):
+    # per-sample scaling is well damped
+    ps = np.sort(np.abs(closed_loop_poles(base)))[::-1]
+    plant_poles = np.abs(np.linalg.eigvals(DiscreteMech.from_params(base.plant.global_slave, base.Ts).Ad))
+    master_poles = np.abs(np.linalg.eigvals(DiscreteMech.from_params(base.plant.master, base.Ts).Ad))
+    assert ps[0] == pytest.approx(plant_poles.max(), abs=1e-3)
+    assert master_poles.max() < ps[0]
+
+
+def test_bad_configs_are_refused():
+    with pytest.raises(ValueError, match="multiple of Ts"):
+        DGPCConfig(h=0.123).validate()
+    with pytest.raises(ValueError, match="R = 0"):
+        DGPCConfig(R=0.0).validate()
+    with pytest.raises(ValueError, match="Hw <= Hp"):
+        DGPCConfig(Hw=12).validate()

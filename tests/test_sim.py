@@ -1,0 +1,146 @@
+"""The paper's results, offline: stability and tracking bounds, baselines, and the simulator's
+own consistency (linear closed-loop map, metrics)."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from teleop.shared.metrics import prediction_floor
+from teleop.shared.offline import metrics_of
+from teleop.shared.scenario import builtin, from_toml, load
+from teleop.shared.sim import Loop, closed_loop_matrix, simulate
+
+
+@pytest.fixture(scope="module")
+def results():
+    names = ["paper-1", "paper-2", "model-error-plus", "model-error-minus", "paper-1-operator",
+             "paper-1-pd", "paper-1-openloop"]
+    return {n: metrics_of(simulate(builtin()[n])) for n in names}
+
+
+def test_paper1_stable_and_near_the_prediction_floor(results):
+    m = results["paper-1"]
+    assert m["stable"] and m["spectral_radius"] < 0.99
+    # the issue's bar: within 1.5x of what any controller with data h old and F_h held can do
+    assert m["rms_error_m"] <= 1.5 * m["prediction_floor_rms_m"]
+    # and far better than a slave that replays the delayed master
+    assert m["rms_error_m"] < 0.25 * m["rms_lag_m"]
+    assert m["rms_reference_m"] > 0.3  # the profile actually moves the master
+
+
+def test_paper2_true_delay_twice_the_design_is_stable(results):
+    m = results["paper-2"]
+    assert m["stable"]
+    # tracking: it lags by the 1 s the controller does not know about, but stays bounded
+    assert m["max_error_m"] < 1.5 * m["rms_reference_m"] * np.sqrt(2) * 2
+
+
+@pytest.mark.parametrize("name", ["model-error-plus", "model-error-minus"])
+def test_model_error_variants_are_stable_and_track(results, name):
+    m = results[name]
+    assert m["stable"]
+    assert m["rms_error_m"] < 2.5 * m["prediction_floor_rms_m"]
+
+
+def test_baselines_track_worse(results):
+    dgpc = results["paper-1"]["rms_error_m"]
+    assert results["paper-1-pd"]["rms_error_m"] >= 3 * dgpc
+    assert results["paper-1-openloop"]["rms_error_m"] >= 3 * dgpc
+
+
+def test_paper_placement_close_to_slave_placement(results):
+    a, b = results["paper-1"], results["paper-1-operator"]
+    assert b["stable"]
+    assert b["rms_error_m"] == pytest.approx(a["rms_error_m"], rel=0.15)
+
+
+def test_linear_closed_loop_map_reproduces_the_simulator():
+    """x(n+1) = A x(n) + b F_h(n), with A and b probed from one step, equals the simulator run."""
+    scen = replace(builtin()["paper-1"], duration=10.0)
+    A = closed_loop_matrix(scen)
+    loop = Loop(scen)
+    n = loop.pack().size
+    loop.unpack(np.zeros(n))
+    loop.step(1.0)
+    b = loop.pack()
+    res = simulate(scen, check=False)
+    x = np.zeros(n)
+    xs = []
+    for f in scen.force(res.t):
+        xs.append(x[2])  # slave position sits at index 2 of the flat state
+        x = A @ x + b * f
+    np.testing.assert_allclose(xs, res.traces["x_s"], atol=1e-12)
+
+
+def test_prediction_floor_equals_the_controllers_master_prediction():
+    res = simulate(builtin()["paper-1"])
+    s = res.scen
+    tr = res.traces
+    floor = prediction_floor(tr["x_m"], tr["v_m"], tr["F_h"], tr["F_e_felt"], s.plant, s.Ts, s.dgpc.d)
+    np.testing.assert_allclose(floor, tr["x_m_pred"], atol=1e-10)
+
+
+def test_toml_scenario_and_csv_force(tmp_path):
+    csv = tmp_path / "f.csv"
+    csv.write_text("t,F_h\n0,0\n1,0\n2,1\n10,1\n")
+    toml = tmp_path / "mine.toml"
+    toml.write_text('base = "paper-1"\nduration = 5.0\n[dgpc]\nR = 0.5\n[plant.slave]\nM = 3.0\n'
+                    '[force]\ncsv = "f.csv"\n')
+    s = from_toml(toml)
+    assert (s.name, s.duration, s.dgpc.R, s.plant.slave.M, s.model.slave.M) == ("mine", 5.0, 0.5, 3.0, 2.5)
+    assert s.force(np.array([0.5, 1.5, 3.0])) == pytest.approx([0.0, 0.5, 1.0])
+    assert load(str(toml)).name == "mine"
+
+
+@pytest.mark.parametrize("body,msg", [
+    ("durration = 3\n", "unknown key"),
+    ("[dgpc]\nHq = 3\n", r"\[dgpc\]: unknown key"),
+    ("[dgpc]\nh = 0.33\n", "multiple of Ts"),
+    ("[force]\nprofile = \"nope\"\n", "unknown force profile"),
+    ("[plant.slave]\nM = -1.0\n", "slave.M"),
+    ("this is not toml\n", "not valid TOML"),
+])
+def test_bad_scenarios_are_refused(tmp_path, body, msg):
+    p = tmp_path / "bad.toml"
+    p.write_text(body)
+    with pytest.raises(ValueError, match=msg):
+        from_toml(p)
+
+
+def test_bad_force_csv(tmp_path):
+    from teleop.shared.forces import ForceProfile
+
+    p = tmp_path / "f.csv"
+    p.write_text("time,force\n0,1\n")
+    with pytest.raises(ValueError, match="t,F_h"):
+        ForceProfile.from_csv(p)
+    p.write_text("t,F_h\n1,0\n0,1\n")
+    with pytest.raises(ValueError, match="increasing"):
+        ForceProfile.from_csv(p)
+
+
+def test_cli_sim_writes_metrics_figure_and_recording(tmp_path):
+    from teleop.shared.cli import main
+    from teleop.shared.rerun_log import read_scalars
+
+    out = tmp_path / "o"
+    assert main(["sim", "--scenario", "fast", "--out", str(out)]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    for key in ("rms_error_m", "max_error_m", "rms_reference_m", "prediction_floor_rms_m", "rms_lag_m",
+                "stable", "closed_loop_poles_abs"):
+        assert key in doc
+    assert doc["stable"] is True
+    png = (out / "figure.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
+    rr = read_scalars(out / "recording.rrd")
+    res = simulate(load("fast"))
+    np.testing.assert_allclose(rr["/positions/x_s"], res.traces["x_s"], atol=1e-12)
+
+
+def test_cli_refuses_bad_input(tmp_path, capsys):
+    from teleop.shared.cli import main
+
+    assert main(["sim", "--scenario", "no-such", "--out", str(tmp_path)]) == 2
+    assert "unknown scenario" in capsys.readouterr().err
