@@ -10,8 +10,9 @@
 # Environment:
 #   ROLES        roles to issue (default: "router operator channel slave viewer")
 #   EXTRA_SANS   extra subjectAltNames, comma separated, e.g. "IP:10.77.0.1,DNS:robot.lab"
-#                (every certificate gets DNS:localhost, IP:127.0.0.1 and IP:::1; a client that
-#                connects to tls/HOST:PORT checks HOST against the router's SANs)
+#                (every certificate gets DNS:localhost, IP:127.0.0.1, IP:::1 and DNS:teleop-<role>;
+#                a client that connects to tls/HOST:PORT checks HOST against the listener's SANs)
+#   EXTRA_SANS_<role>  extra subjectAltNames for one role only, e.g. EXTRA_SANS_router="IP:192.0.2.10"
 #   DAYS         validity in days (default 825)
 #   START_DATE, END_DATE  explicit validity (YYYYMMDDHHMMSSZ), overrides DAYS; for tests that need
 #                an expired or not-yet-valid certificate
@@ -22,8 +23,8 @@ set -euo pipefail
 out=${1:?usage: make-certs.sh OUTDIR}
 roles=${ROLES:-router operator channel slave viewer}
 days=${DAYS:-825}
-sans="DNS:localhost,IP:127.0.0.1,IP:::1"
-if [[ -n "${EXTRA_SANS:-}" ]]; then sans="$sans,$EXTRA_SANS"; fi
+base_sans="DNS:localhost,IP:127.0.0.1,IP:::1"
+if [[ -n "${EXTRA_SANS:-}" ]]; then base_sans="$base_sans,$EXTRA_SANS"; fi
 
 command -v openssl >/dev/null || { echo "make-certs.sh: openssl not found (apt-get install openssl)" >&2; exit 1; }
 mkdir -p "$out"
@@ -67,7 +68,7 @@ keyUsage = critical,digitalSignature,keyEncipherment
 extendedKeyUsage = serverAuth,clientAuth
 subjectKeyIdentifier = hash
 authorityKeyIdentifier = keyid
-subjectAltName = $sans
+subjectAltName = \$ENV::LEAF_SANS
 CNF
 : > "$work/index.txt"
 openssl rand -hex 16 > "$work/serial"
@@ -79,6 +80,10 @@ else
 fi
 
 for role in $roles; do
+    sans="$base_sans,DNS:teleop-$role"
+    per_role="EXTRA_SANS_$role"
+    if [[ -n "${!per_role:-}" ]]; then sans="$sans,${!per_role}"; fi
+    export LEAF_SANS="$sans"
     openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$out/$role-key.pem" 2>/dev/null
     chmod 600 "$out/$role-key.pem"
     openssl req -new -key "$out/$role-key.pem" -subj "/CN=$role" -out "$work/$role.csr"
