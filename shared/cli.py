@@ -38,6 +38,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench_main(args)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    from .session import SessionError, SessionOptions, run_router
+
+    opts = SessionOptions.from_args(args)
+    if not opts.listen and opts.config_file is None:
+        opts.listen = ["tcp/0.0.0.0:7447"]
+    try:
+        return run_router(opts)
+    except SessionError as e:
+        print(f"teleop router: {e}", file=sys.stderr)
+        return 3
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="teleop", description="DGPC bilateral teleoperation over Zenoh")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -52,6 +65,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-figure", action="store_true")
     s.add_argument("--no-recording", action="store_true")
     s.set_defaults(func=_cmd_sim)
+
+    from teleop.channel import emulator
+    from teleop.operator import station
+    from teleop.slave import robot
+
+    from . import orchestrate
+
+    for name, mod, text in (("operator", station, "the operator station (master device)"),
+                            ("channel", emulator, "the network emulation"),
+                            ("slave", robot, "the slave robot running the DGPC")):
+        s = sub.add_parser(name, help=text)
+        mod.add_arguments(s)
+        s.set_defaults(func=mod.run)
+    s = sub.add_parser("run", help="local multi-process run: router, channel, slave, operator")
+    orchestrate.add_arguments(s)
+    s.set_defaults(func=orchestrate.run)
+    s = sub.add_parser("router", help="embedded Zenoh router (for hosts without zenohd)")
+    from .session import SessionOptions
+
+    SessionOptions.add_arguments(s)
+    s.set_defaults(func=_cmd_router)
 
     s = sub.add_parser("bench", help="benchmarks: DGPC step, whole paper-1 run")
     s.add_argument("--repeat", type=int, default=20)

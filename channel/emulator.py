@@ -1,0 +1,175 @@
+"""`teleop channel`: network emulation between operator and slave. Forwards each direction with
+its own seeded impairments; the delay is applied from the sender's timestamp."""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import resource
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from teleop.shared.impairments import Impairment, ImpairmentConfig
+from teleop.shared.node import ClockTracker, Node, add_common_args
+from teleop.shared.protocol import Decoder
+from teleop.shared.session import SessionError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_args(p, "channel")
+    p.add_argument("--channel-config", type=Path, default=None, metavar="FILE.toml",
+                   help="impairments: tables [ms] and [sm] (docs/channel.md); default: constant delays "
+                        "equal to the scenario's")
+    p.add_argument("--seed", type=int, default=1, help="seed of the impairment random streams")
+
+
+def load_config(path: Path | None, delay_ms: float, delay_sm: float) -> dict[str, ImpairmentConfig]:
+    if path is None:
+        return {"ms": ImpairmentConfig(delay_s=delay_ms), "sm": ImpairmentConfig(delay_s=delay_sm)}
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as e:
+        raise ValueError(f"channel config {path}: cannot read ({e.strerror})") from e
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"channel config {path}: not valid TOML ({e})") from e
+    unknown = set(data) - {"ms", "sm"}
+    if unknown:
+        raise ValueError(f"channel config {path}: unknown table(s) {sorted(unknown)}; use [ms] and [sm]")
+    out = {}
+    for d, default in (("ms", delay_ms), ("sm", delay_sm)):
+        table = dict(data.get(d, {"delay_s": default}))
+        try:
+            out[d] = ImpairmentConfig.from_dict(table, base_dir=Path(path).parent)
+        except ValueError as e:
+            raise ValueError(f"channel config {path} [{d}]: {e}") from e
+    return out
+
+
+class Direction:
+    """One direction: subscribe to tx, impair, schedule, put on rx."""
+
+    def __init__(self, node: Node, name: str, src: str, dst: str, cfg: ImpairmentConfig, seed: int,
+                 sender: str):
+        self.name = name
+        self.imp = Impairment(cfg, seed)
+        self.decoder = Decoder()
+        self.heap: list[tuple[float, int, bytes]] = []
+        self.cv = threading.Condition()
+        self._n = 0
+        self._stop = False
+        self.errors: list[float] = []  # forward time - scheduled time
+        self.tracker = ClockTracker(node.session, node.keys.clock(sender))
+        self.pub = node.session.declare_publisher(dst, express=True)
+        self.sub = node.session.declare_subscriber(src, self._on_sample)
+        self.thread = threading.Thread(target=self._run, name=f"channel:{name}", daemon=True)
+        self.thread.start()
+
+    def _on_sample(self, sample: Any) -> None:
+        t_arr = time.time()
+        payload = sample.payload.to_bytes()
+        msg = self.decoder(payload)
+        if msg is None:
+            return  # counted; a malformed sample is not relayed
+        with self.cv:
+            for t in self.imp.process(msg.seq, msg.t_send, t_arr):
+                self._n += 1
+                heapq.heappush(self.heap, (t, self._n, payload))
+            self.cv.notify()
+
+    def _run(self) -> None:
+        with self.cv:
+            while not self._stop:
+                if self.heap and self.heap[0][0] <= time.time():
+                    t, _, payload = heapq.heappop(self.heap)
+                    self.pub.put(payload)
+                    self.errors.append(time.time() - t)
+                    continue
+                timeout = min(self.heap[0][0] - time.time(), 0.5) if self.heap else 0.5
+                self.cv.wait(max(timeout, 0.0))
+
+    def update_offset(self) -> None:
+        if self.tracker.has_estimate():
+            off = -self.tracker.offset()  # channel - sender
+            with self.cv:
+                self.imp.set_clock_offset(off)
+
+    def stats(self) -> dict:
+        from teleop.shared.playout import summary_stats
+
+        with self.cv:
+            s = self.imp.stats()
+            s["rejected"] = self.decoder.rejected_total
+            s["rejected_reasons"] = dict(self.decoder.rejected)
+            s["pending"] = len(self.heap)
+            s["forward_error_ms"] = summary_stats([e * 1e3 for e in self.errors])
+        s["clock"] = self.tracker.snapshot()
+        return s
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        with self.cv:
+            self._stop = True
+            self.cv.notify()
+        self.thread.join(2.0)
+        self.tracker.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        node = Node("channel", args)
+    except SessionError as e:
+        print(f"teleop channel: {e}", file=sys.stderr)
+        return 3
+    except ValueError as e:
+        print(f"teleop channel: {e}", file=sys.stderr)
+        return 2
+    try:
+        try:
+            cfg = load_config(args.channel_config, node.scen.delay_ms, node.scen.delay_sm)
+        except ValueError as e:
+            print(f"teleop channel: {e}", file=sys.stderr)
+            return 2
+        return _run(node, cfg)
+    finally:
+        node.close()
+
+
+def _run(node: Node, cfg: dict[str, ImpairmentConfig]) -> int:
+    args, keys, scen = node.args, node.keys, node.scen
+    node.install_signals()
+    dirs = {
+        "ms": Direction(node, "ms", keys.ms_tx, keys.ms_rx, cfg["ms"], args.seed, "operator"),
+        "sm": Direction(node, "sm", keys.sm_tx, keys.sm_rx, cfg["sm"], args.seed + 1, "slave"),
+    }
+    for d in dirs.values():
+        node.on_close(d.close)
+    for d in dirs.values():
+        d.tracker.sync(4)
+    start = node.wait_start()
+    if start is None:
+        print("teleop channel: no start message (is the leader running?)", file=sys.stderr)
+        return 4
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    for d in dirs.values():
+        d.tracker.sync(4)
+        d.update_offset()
+        d.imp.set_start_time(start.epoch)
+        d.tracker.start()
+    steps = min(scen.steps, start.steps)
+    max_delay = max(c.delay_s for c in cfg.values()) + 1.0
+    end = start.epoch + steps * scen.Ts + max_delay + 0.5
+    while not node.stop.wait(0.5) and time.time() < end:
+        for d in dirs.values():
+            d.update_offset()
+        node.publish_status(state="running", **{f"{k}_forwarded": d.imp.forwarded for k, d in dirs.items()})
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    result = {"role": "channel", "config": {k: c.to_dict() for k, c in cfg.items()}, "seed": args.seed,
+              "directions": {k: d.stats() for k, d in dirs.items()},
+              "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)}
+    node.write_result(result)
+    node.publish_status(state="done")
+    return 0

@@ -1,0 +1,112 @@
+"""`teleop operator`: the operator station. Simulates the master device (1) under the operator
+force profile, feels F_e played out at constant h, publishes master samples at Ts."""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+
+import numpy as np
+from teleop.shared.conceal import SlaveConcealer
+from teleop.shared.node import ClockTracker, Node, PlayoutWorker, add_common_args
+from teleop.shared.protocol import MasterSample, SlaveSample, encode
+from teleop.shared.rt import Ticker
+from teleop.shared.session import SessionError
+from teleop.shared.sim import MasterStation
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_args(p, "operator")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        node = Node("operator", args)
+    except SessionError as e:
+        print(f"teleop operator: {e}", file=sys.stderr)
+        return 3
+    try:
+        return _run(node)
+    finally:
+        node.close()
+
+
+def _run(node: Node) -> int:
+    args, scen, keys = node.args, node.scen, node.keys
+    node.install_signals()
+    Ts, N = scen.Ts, scen.steps
+    h = args.playout_h if args.playout_h is not None else scen.delay_sm
+    d = round(h / Ts)
+    if abs(d * Ts - h) > 1e-9:
+        print(f"teleop operator: --playout-h {h} must be a multiple of Ts = {Ts}", file=sys.stderr)
+        return 2
+    fb = PlayoutWorker(node.session, keys.sm_rx, d * Ts)
+    fb.expect = SlaveSample
+    node.on_close(fb.close)
+    pub = node.session.declare_publisher(keys.ms_tx, express=True)
+    tracker = ClockTracker(node.session, keys.clock("slave"))
+    node.on_close(tracker.close)
+    node.open_rerun()
+    start = node.wait_start(peers=["slave"] + ([] if args.direct else ["channel"]))
+    if start is None:
+        print("teleop operator: no start message (is the leader running?)", file=sys.stderr)
+        return 4
+    N = min(N, start.steps)
+    tracker.sync(4)
+    tracker.start()
+    master = MasterStation(scen.plant, Ts)
+    conceal = SlaveConcealer(scen.model, Ts)
+    F = scen.force(np.arange(N) * Ts)
+    tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed")}
+    ticker = Ticker(start.epoch, Ts)
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    n_done = 0
+    for n in range(N):
+        if node.stop.is_set():
+            break
+        ticker.wait(n)
+        if n % 10 == 0 and tracker.has_estimate():
+            fb.set_clock_offset(-tracker.offset())  # receiver - sender
+        j = n - d
+        delay = np.nan
+        concealed = 0.0
+        if j <= 0:
+            F_ef = 0.0  # zero initial conditions: nothing was felt before the start
+        else:
+            s = fb.take(j)
+            if s is not None:
+                conceal.use(np.array([s.x_s, s.v_s, s.F_e, s.u_s]))
+                F_ef = s.F_e
+                delay = fb.buf.last_delay if fb.buf.last_delay is not None else np.nan
+            else:
+                F_ef = float(conceal.conceal()[2])
+                concealed = 1.0
+        tr["x_m"][n], tr["v_m"][n] = master.X
+        tr["F_h"][n], tr["F_e_felt"][n] = F[n], F_ef
+        new = master.step(float(F[n]), F_ef)
+        pub.put(encode(MasterSample(seq=n + 1, k=n + 1, t_send=time.time(), x_m=float(new[0]),
+                                    v_m=float(new[1]), F_h=float(F[n]), F_e_felt=F_ef)))
+        ticker.done()
+        tr["sm_delay"][n], tr["concealed"][n] = delay, concealed
+        st = fb.buf
+        node.log(n, {"/positions/x_m": tr["x_m"][n], "/forces/F_h": F[n], "/forces/F_e_felt": F_ef,
+                     "/network/sm/delay": delay, "/network/sm/buffer_depth": st.depth,
+                     "/network/sm/late": st.late, "/network/sm/lost": st.lost,
+                     "/network/sm/duplicates": st.duplicate,
+                     "/network/sm/rejected": fb.decoder.rejected_total,
+                     "/timing/operator/period_error_ms": ticker.stats.errors[-1] * 1e3,
+                     "/timing/operator/missed": ticker.stats.missed})
+        if n % 10 == 0:
+            node.publish_status(state="running", n=n, x_m=float(tr["x_m"][n]), late=st.late, lost=st.lost,
+                                delay=None if np.isnan(delay) else float(delay))
+        n_done = n + 1
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    node.publish_status(state="done", n=n_done)
+    result = {"role": "operator", "steps": n_done, "h_s": d * Ts, "d": d, "epoch": start.epoch,
+              "sent": n_done, "timing": ticker.stats.summary(), "feedback": fb.stats(),
+              "concealed": conceal.concealed, "clock": tracker.snapshot(),
+              "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)}
+    node.write_result(result, {k: v[:n_done] for k, v in tr.items()})
+    return 0 if n_done == N else 130

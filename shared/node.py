@@ -1,0 +1,299 @@
+"""What the three processes share: CLI options, the Zenoh session, the start handshake, status
+messages, the playout worker, clock tracking, Rerun, and the per-process result files.
+Thin wiring only; the logic lives in the pure core."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from .clocksync import ClockEstimator
+from .playout import PlayoutBuffer
+from .protocol import Decoder, Keys
+from .scenario import Scenario, load
+from .session import ClockClient, SessionOptions, open_session, serve_clock
+
+ROLES = ("operator", "channel", "slave")
+GUARD_S = 0.010  # release guard after t_send + h (docs/timing.md)
+
+
+def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
+    p.add_argument("--scenario", default="paper-1", help="built-in name or TOML file")
+    p.add_argument("--name", default="default", help="session/robot name in the key expressions")
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
+    p.add_argument("--out", type=Path, default=None, help="folder for this process's results")
+    p.add_argument("--recording-id", default=None, help="Rerun recording id shared by all processes")
+    p.add_argument("--rerun-connect", default=None, metavar="URL", help="stream to a Rerun viewer/server")
+    p.add_argument("--no-rerun", action="store_true", help="no Rerun logging")
+    p.add_argument("--direct", action="store_true", help="no channel: subscribe to the peer's tx key")
+    p.add_argument("--playout-h", type=float, default=None,
+                   help="constant playout delay h (s); default: the scenario's delay toward this process")
+    p.add_argument("--lead", action="store_true",
+                   help="start the run when the peers are ready (what `teleop run` does itself)")
+    p.add_argument("--wait-start", type=float, default=60.0, help="seconds to wait for the start message")
+    SessionOptions.add_arguments(p)
+
+
+def ctl_key(keys: Keys) -> str:
+    return f"{keys.prefix}/ctl"
+
+
+@dataclass
+class Start:
+    epoch: float      # in the leader's clock (operator's clock when it leads)
+    steps: int
+    leader: str
+
+
+class Node:
+    """Session, clock service, status publisher and start handshake of one role."""
+
+    def __init__(self, role: str, args: argparse.Namespace):
+        self.role = role
+        self.args = args
+        self.scen: Scenario = load(args.scenario)
+        if args.duration is not None:
+            from dataclasses import replace
+
+            self.scen = replace(self.scen, duration=args.duration)
+        self.keys = Keys(args.name, direct=args.direct)
+        self.out: Path | None = args.out
+        self.stop = threading.Event()
+        self.session = open_session(SessionOptions.from_args(args), role)
+        self._closers: list[Callable[[], Any]] = []
+        self._clock_q = serve_clock(self.session, self.keys.clock(role))
+        self._status_pub = self.session.declare_publisher(self.keys.status(role))
+        self._start: Start | None = None
+        self._start_ev = threading.Event()
+        self._ctl_sub = self.session.declare_subscriber(ctl_key(self.keys), self._on_ctl)
+        self.rec = None
+        self.tlog = None
+
+    # ---- lifecycle ------------------------------------------------------------------------------
+    def install_signals(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+
+    def _on_ctl(self, sample: Any) -> None:
+        # a bad control message is ignored, never fatal
+        with contextlib.suppress(Exception):
+            msg = msgpack.unpackb(sample.payload.to_bytes())
+            if msg.get("cmd") == "start" and self._start is None:
+                self._start = Start(float(msg["epoch"]), int(msg["steps"]), str(msg.get("leader", "")))
+                self._start_ev.set()
+            elif msg.get("cmd") == "stop":
+                self.stop.set()
+
+    def publish_status(self, **fields: Any) -> None:
+        fields.setdefault("role", self.role)
+        fields.setdefault("t", time.time())
+        self._status_pub.put(msgpack.packb(fields, use_bin_type=True))
+
+    def wait_start(self, peers: list[str] | None = None) -> Start | None:
+        """Announce readiness until the start message arrives (or lead it when --lead)."""
+        deadline = time.time() + self.args.wait_start
+        ready: set[str] = set()
+        sub = None
+        if self.args.lead:
+            def on_status(s: Any) -> None:
+                with contextlib.suppress(Exception):
+                    m = msgpack.unpackb(s.payload.to_bytes())
+                    if m.get("state") == "ready":
+                        ready.add(m.get("role"))
+            sub = self.session.declare_subscriber(f"{self.keys.prefix}/status/*", on_status)
+        try:
+            while not self.stop.is_set() and time.time() < deadline:
+                self.publish_status(state="ready")
+                if self.args.lead and set(peers or []) <= ready:
+                    publish_start(self.session, self.keys, self.scen.steps, leader=self.role)
+                if self._start_ev.wait(0.2):
+                    return self._start
+            return None
+        finally:
+            if sub is not None:
+                sub.undeclare()
+
+    def open_rerun(self) -> None:
+        if self.args.no_rerun:
+            return
+        from .rerun_log import TraceLogger, open_recording
+
+        rid = self.args.recording_id or f"teleop-{self.args.name}"
+        save = self.out / f"{self.role}.rrd" if self.out else None
+        self.rec = open_recording(rid, save=save, connect=self.args.rerun_connect, role=self.role,
+                                  send_blueprint=self.role == "operator")
+        self.tlog = TraceLogger(self.rec, self.scen.Ts, batch=20)
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        if self.tlog is not None:
+            self.tlog.add(step, values)
+
+    def write_result(self, result: dict, traces: dict[str, np.ndarray] | None = None) -> None:
+        if self.out is None:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / f"{self.role}.json").write_text(json.dumps(result, indent=2, default=_jsonable) + "\n")
+        if traces is not None:
+            np.savez(self.out / f"{self.role}.npz", **traces)
+
+    def close(self) -> None:
+        for fn in reversed(self._closers):
+            with contextlib.suppress(Exception):  # closing must go on
+                fn()
+        if self.tlog is not None:
+            self.tlog.close()
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()
+        self.session.close()
+
+    def on_close(self, fn: Callable[[], Any]) -> None:
+        self._closers.append(fn)
+
+
+def publish_start(session: Any, keys: Keys, steps: int, leader: str, lead_s: float = 0.5,
+                  clock: Callable[[], float] = time.time) -> float:
+    epoch = clock() + lead_s
+    session.put(ctl_key(keys), msgpack.packb({"cmd": "start", "epoch": epoch, "steps": steps, "leader": leader}))
+    return epoch
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
+
+
+class PlayoutWorker:
+    """Subscribes to a sample stream, decodes (counting rejects), buffers, and releases each sample
+    at its release instant from a thread of its own, so release error is timer jitter only."""
+
+    def __init__(self, session: Any, key: str, h: float, clock: Callable[[], float] = time.time,
+                 guard: float = GUARD_S):
+        self.buf: PlayoutBuffer = PlayoutBuffer(h, guard)
+        self.decoder = Decoder()
+        self.clock = clock
+        self.cv = threading.Condition()
+        self.wrong_type = 0
+        self._stop = False
+        self.expect: type | None = None
+        self.sub = session.declare_subscriber(key, self._on_sample)
+        self.thread = threading.Thread(target=self._run, name=f"playout:{key}", daemon=True)
+        self.thread.start()
+
+    def _on_sample(self, sample: Any) -> None:
+        t_arr = self.clock()
+        msg = self.decoder(sample.payload.to_bytes())
+        if msg is None:
+            return
+        if self.expect is not None and not isinstance(msg, self.expect):
+            self.wrong_type += 1
+            return
+        with self.cv:
+            self.buf.push(msg, t_arr)
+            self.cv.notify()
+
+    def _run(self) -> None:
+        with self.cv:
+            while not self._stop:
+                t = self.buf.next_release_time()
+                now = self.clock()
+                if t is not None and t <= now:
+                    self.buf.release_due(now)
+                    continue
+                self.cv.wait(None if t is None else min(t - now, 0.5))
+
+    def take(self, k: int) -> Any:
+        with self.cv:
+            self.buf.release_due(self.clock())
+            return self.buf.take(k)
+
+    def set_clock_offset(self, offset: float) -> None:
+        with self.cv:
+            self.buf.set_clock_offset(offset)
+            self.cv.notify()
+
+    def stats(self) -> dict:
+        with self.cv:
+            s = self.buf.stats()
+        s["rejected_decode"] = self.decoder.rejected_total
+        s["rejected_reasons"] = dict(self.decoder.rejected)
+        s["wrong_type"] = self.wrong_type
+        return s
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        with self.cv:
+            self._stop = True
+            self.cv.notify()
+        self.thread.join(2.0)
+
+
+class ClockTracker:
+    """Keeps an offset estimate to a peer's clock queryable, refreshed in the background.
+    offset() = peer_clock - local_clock (the estimator's server-minus-client). The lock only guards
+    the estimator, never an exchange in flight (a silent peer must not stall the caller)."""
+
+    def __init__(self, session: Any, key: str, clock: Callable[[], float] = time.time,
+                 interval_s: float = 0.5):
+        self.client = ClockClient(session, key, clock=clock, timeout_s=0.5)
+        self.est = ClockEstimator()
+        self.clock = clock
+        self.interval_s = interval_s
+        self._stop = threading.Event()
+        self.lock = threading.Lock()
+        self.thread = threading.Thread(target=self._run, name=f"clock:{key}", daemon=True)
+
+    def exchange(self) -> bool:
+        ex = self.client.exchange()
+        if ex is None:
+            return False
+        with self.lock:
+            self.est.add(*ex)
+        return True
+
+    def sync(self, n: int = 16) -> bool:
+        ok = 0
+        for _ in range(n):
+            ok += self.exchange()
+            time.sleep(0.01)
+        return ok > 0
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            self.exchange()
+
+    def has_estimate(self) -> bool:
+        with self.lock:
+            return self.est.n_exchanges > 0
+
+    def offset(self) -> float:
+        with self.lock:
+            return float(self.est.offset_at(self.clock()))
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            return self.est.snapshot(self.clock())
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.thread.is_alive():
+            self.thread.join(2.0)
