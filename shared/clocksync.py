@@ -103,10 +103,13 @@ class ClockEstimator:
     max_skew_ppm: assumed worst-case relative skew of the two clocks (prior for the bound).
     step_after: consecutive consistent suspects that are taken as a server clock step.
     slack: seconds added to every exchange's half-width, to tolerate coarse clocks or slewing (0 = exact).
+    min_span_s: the skew is fitted only once the fitted exchanges span this long (client time); before, a
+      slope from a few seconds of noisy offsets would extrapolate worse than none: skew 0, clipped into
+      the hard interval.
     """
 
     def __init__(self, window: int = 64, quantile: float = 0.5, max_skew_ppm: float = 500.0,
-                 step_after: int = 3, slack: float = 0.0) -> None:
+                 step_after: int = 3, slack: float = 0.0, min_span_s: float = 10.0) -> None:
         if window < 2:
             raise ValueError("window must be >= 2")
         if not 0.0 < quantile <= 1.0:
@@ -116,6 +119,7 @@ class ClockEstimator:
         self.max_skew = max_skew_ppm * 1e-6
         self.step_after = step_after
         self.slack = slack
+        self.min_span_s = min_span_s
         self._ex: deque[Exchange] = deque(maxlen=window)
         self._suspects: list[Exchange] = []
         self.n_exchanges = 0
@@ -186,7 +190,8 @@ class ClockEstimator:
         du = us - uref
         sxx = float(np.sum(w * du * du))
         # Too short a time span for a slope: assume zero skew (within the prior) until there is one.
-        skew = float(np.sum(w * du * (ths - np.average(ths, weights=w))) / sxx) if sxx > 1e-12 else 0.0
+        fit_skew = sxx > 1e-12 and float(np.ptp(us)) >= self.min_span_s
+        skew = float(np.sum(w * du * (ths - np.average(ths, weights=w))) / sxx) if fit_skew else 0.0
         skew = min(max(skew, lo), hi)
         theta0 = float(np.sum(w * (ths - skew * du)) / np.sum(w))
         self._t_ref = t0 + uref

@@ -200,3 +200,18 @@ def test_rejects_non_causal_input() -> None:
         est.add(10.0, 5.0, 5.1, 9.0)  # t4 < t1
     with pytest.raises(ValueError):
         est.add(math.nan, 5.0, 5.1, 11.0)
+
+
+def test_no_skew_from_a_short_span() -> None:
+    """A few seconds of noisy offsets give no skew (min_span_s): extrapolation would be worse than none."""
+    rng = np.random.default_rng(9)
+    srv = server_clock(skew=0.0)
+    est = ClockEstimator(min_span_s=10.0)
+    for k in range(10):
+        est.add(*exchange(srv, T0 + 0.5 * k, jitter(rng, "exp", 0.3e-3), jitter(rng, "exp", 1e-3)))
+    assert est.skew_ppm() == 0.0
+    for k in range(10, 60):
+        est.add(*exchange(srv, T0 + 0.5 * k, jitter(rng, "exp", 0.3e-3), jitter(rng, "exp", 1e-3)))
+    assert est.skew_ppm() != 0.0 and abs(est.skew_ppm()) < 30.0
+    lo, hi = est.skew_interval_ppm()
+    assert lo <= 0.0 <= hi

@@ -151,19 +151,19 @@ def test_b_c_only_the_operator_reaches_the_slave(certs: Path, router: str) -> No
 
 # ------------------------------------------------------------------------------------- full matrix
 PUT_ALLOWED = {
-    "operator": {"ms/tx", "status/operator"},
-    "slave": {"sm/tx", "status/slave"},
+    "operator": {"ms/tx", "status/operator", "ctl"},
+    "slave": {"sm/tx", "status/slave", "ctl"},
     "channel": {"ms/rx", "sm/rx", "status/channel"},
     "viewer": set(),
 }
 # What each role subscribes to in this test; entries after "|" are NOT allowed to that role.
 SUBSCRIBES = {
-    "operator": (["sm/rx", "sm/tx", "status/slave"], ["ms/rx", "ms/tx"]),
-    "slave": (["ms/rx", "ms/tx", "status/operator"], ["sm/rx", "sm/tx"]),
-    "channel": (["ms/tx", "sm/tx"], ["ms/rx", "sm/rx"]),
+    "operator": (["sm/rx", "sm/tx", "status/slave", "ctl"], ["ms/rx", "ms/tx"]),
+    "slave": (["ms/rx", "ms/tx", "status/operator", "ctl"], ["sm/rx", "sm/tx"]),
+    "channel": (["ms/tx", "sm/tx", "ctl"], ["ms/rx", "sm/rx"]),
     "viewer": (["**"], []),
 }
-SUFFIXES = ["ms/tx", "ms/rx", "sm/tx", "sm/rx", "status/operator", "status/channel", "status/slave"]
+SUFFIXES = ["ms/tx", "ms/rx", "sm/tx", "sm/rx", "status/operator", "status/channel", "status/slave", "ctl"]
 
 
 def test_put_subscribe_matrix(certs: Path, router: str) -> None:

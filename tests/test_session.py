@@ -418,3 +418,54 @@ def test_clock_exchange_two_processes() -> None:
     assert len(ex) >= 55
     assert abs(off) < 1e-3
     assert abs(off) <= est.bound(time.time()) + 1e-6
+
+
+def test_peer_mtls_configs_without_router(certs: Path) -> None:
+    """deploy/zenoh/peer-mtls: two peers over mutual TLS; a certificate from another CA is not let in."""
+    p1, p2 = free_port(), free_port()
+    cfg = REPO / "deploy" / "zenoh" / "peer-mtls"
+    op = tls_opts(certs, "operator", config_file=cfg / "operator.json5", listen=[f"tls/127.0.0.1:{p1}"],
+                  connect=[f"tls/127.0.0.1:{p2}"])
+    sl = tls_opts(certs, "slave", config_file=cfg / "slave.json5", listen=[f"tls/127.0.0.1:{p2}"],
+                  connect=[f"tls/127.0.0.1:{p1}"])
+    got: list[bytes] = []
+    with open_session(op, "operator") as a, open_session(sl, "slave") as b:
+        sub = b.declare_subscriber("teleop/p/ms/tx", lambda s: got.append(s.payload.to_bytes()))
+        deadline = time.monotonic() + 5
+        while not a.info.peers_zid() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        for _ in range(5):
+            a.put("teleop/p/ms/tx", b"x")
+        deadline = time.monotonic() + 3
+        while len(got) < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        r = certs / "rogue"
+        rogue = SessionOptions(config_file=cfg / "channel.json5", connect=[f"tls/127.0.0.1:{p1}"],
+                               listen=[f"tls/127.0.0.1:{free_port()}"], tls_ca=certs / "ca.pem",
+                               tls_cert=r / "channel.pem", tls_key=r / "channel-key.pem")
+        with pytest.raises(SessionError, match="is not signed by CA"):
+            open_session(rogue, "channel")
+        why = probe_tls("127.0.0.1", p1, str(certs / "ca.pem"), str(r / "channel.pem"), str(r / "channel-key.pem"))
+        assert why is not None and "not trusted" in why
+        sub.undeclare()
+    assert len(got) == 5
+
+
+def test_plain_deploy_configs_route(tmp_path: Path) -> None:
+    """deploy/zenoh/router.json5 + <role>.json5 (client mode), endpoints overridden to loopback."""
+    port = free_port()
+    d = REPO / "deploy" / "zenoh"
+    got: list[bytes] = []
+    with open_session(SessionOptions(config_file=d / "router.json5", listen=[f"tcp/127.0.0.1:{port}"]), "router"), \
+            open_session(SessionOptions(config_file=d / "slave.json5", connect=[f"tcp/127.0.0.1:{port}"]), "slave") as s, \
+            open_session(SessionOptions(config_file=d / "operator.json5", connect=[f"tcp/127.0.0.1:{port}"]),
+                         "operator") as o:
+        sub = s.declare_subscriber("teleop/p/ms/tx", lambda smp: got.append(smp.payload.to_bytes()))
+        time.sleep(0.3)
+        o.put("teleop/p/ms/tx", b"x")
+        deadline = time.monotonic() + 2
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+        sub.undeclare()
+    assert got == [b"x"]
