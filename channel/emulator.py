@@ -62,6 +62,8 @@ class Direction:
         self._n = 0
         self._stop = False
         self.errors: list[float] = []  # forward time - scheduled time
+        self.dropped_k: list[int] = []
+        self.duplicated_k: list[int] = []
         self.tracker = ClockTracker(node.session, node.keys.clock(sender))
         self.pub = node.session.declare_publisher(dst, express=True)
         self.sub = node.session.declare_subscriber(src, self._on_sample)
@@ -75,7 +77,12 @@ class Direction:
         if msg is None:
             return  # counted; a malformed sample is not relayed
         with self.cv:
-            for t in self.imp.process(msg.seq, msg.t_send, t_arr):
+            times = self.imp.process(msg.seq, msg.t_send, t_arr)
+            if not times:
+                self.dropped_k.append(msg.k)
+            elif len(times) > 1:
+                self.duplicated_k.append(msg.k)
+            for t in times:
                 self._n += 1
                 heapq.heappush(self.heap, (t, self._n, payload))
             self.cv.notify()
@@ -105,6 +112,8 @@ class Direction:
             s["rejected"] = self.decoder.rejected_total
             s["rejected_reasons"] = dict(self.decoder.rejected)
             s["pending"] = len(self.heap)
+            s["dropped_k"] = list(self.dropped_k)
+            s["duplicated_k"] = list(self.duplicated_k)
             s["forward_error_ms"] = summary_stats([e * 1e3 for e in self.errors])
         s["clock"] = self.tracker.snapshot()
         return s
@@ -162,9 +171,22 @@ def _run(node: Node, cfg: dict[str, ImpairmentConfig]) -> int:
     steps = min(scen.steps, start.steps)
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
     end = start.epoch + steps * scen.Ts + max_delay + 0.5
-    while not node.stop.wait(0.5) and time.time() < end:
+    node.open_rerun()
+    while not node.stop.wait(0.25) and time.time() < end:
         for d in dirs.values():
             d.update_offset()
+        n = int((time.time() - start.epoch) / scen.Ts)
+        if n >= 0:
+            vals: dict[str, float] = {}
+            for k, d in dirs.items():
+                with d.cv:
+                    vals[f"/network/{k}/channel_dropped"] = d.imp.dropped_loss + d.imp.dropped_outage
+                    vals[f"/network/{k}/channel_duplicated"] = d.imp.duplicated
+            # the channel's timing: how late it forwarded relative to the emulated release instant
+            errs = dirs["ms"].errors[-20:] + dirs["sm"].errors[-20:]
+            if errs:
+                vals["/timing/channel/period_error_ms"] = 1e3 * max(errs)
+            node.log(n, vals)
         node.publish_status(state="running", **{f"{k}_forwarded": d.imp.forwarded for k, d in dirs.items()})
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     result = {"role": "channel", "config": {k: c.to_dict() for k, c in cfg.items()}, "seed": args.seed,

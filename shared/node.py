@@ -8,6 +8,7 @@ import argparse
 import contextlib
 import json
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -25,7 +26,9 @@ from .scenario import Scenario, load
 from .session import ClockClient, SessionOptions, open_session, serve_clock
 
 ROLES = ("operator", "channel", "slave")
-GUARD_S = 0.010  # release guard after t_send + h (docs/timing.md)
+GUARD_S = 0.020  # release guard after t_send + h: covers transport and scheduling (docs/timing.md)
+SPIN_S = 0.0005  # the playout thread spins (yielding) for the last half millisecond before a release
+SWITCH_INTERVAL_S = 0.0005  # GIL hand-over: the default 5 ms would delay the playout thread
 
 
 def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
@@ -62,6 +65,7 @@ class Node:
     def __init__(self, role: str, args: argparse.Namespace):
         self.role = role
         self.args = args
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.scen: Scenario = load(args.scenario)
         if args.duration is not None:
             from dataclasses import replace
@@ -216,7 +220,16 @@ class PlayoutWorker:
                 if t is not None and t <= now:
                     self.buf.release_due(now)
                     continue
-                self.cv.wait(None if t is None else min(t - now, 0.5))
+                if t is not None and t - now < SPIN_S:
+                    # the last stretch without the condition variable: its timed wait overshoots
+                    self.cv.release()
+                    try:
+                        while self.clock() < t:
+                            time.sleep(0)
+                    finally:
+                        self.cv.acquire()
+                    continue
+                self.cv.wait(None if t is None else min(t - now - SPIN_S, 0.5))
 
     def take(self, k: int) -> Any:
         with self.cv:

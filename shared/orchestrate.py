@@ -45,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--serve-web", action="store_true", help="serve the browser viewer and print its URL")
     g.add_argument("--connect", dest="rerun_url", default=None, metavar="URL",
                    help="stream to a Rerun viewer that runs elsewhere (rerun+http://HOST:PORT/proxy)")
+    p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
@@ -117,7 +118,7 @@ def run(a: argparse.Namespace) -> int:
     parts.mkdir(parents=True)
     name = a.name or f"run{uuid.uuid4().hex[:8]}"
     rid = f"teleop-{name}"
-    port = free_port()
+    port = a.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     roles = ["slave", "operator"] + ([] if a.no_channel else ["channel"])
     rerun_url = _rerun_sink(a, rid)

@@ -31,7 +31,7 @@ SIM_TIME = "sim_time"  # duration timeline: k * Ts seconds
 
 DIRECTIONS = ("ms", "sm")
 ROLES = ("operator", "channel", "slave")
-COUNTS = ("late", "lost", "duplicates", "rejected")
+COUNTS = ("late", "lost", "duplicates", "rejected", "channel_dropped", "channel_duplicated")
 
 Rgb = tuple[int, int, int]
 
@@ -49,7 +49,8 @@ PINK: Rgb = (240, 120, 200)
 
 _ARROW = {"ms": "m→s", "sm": "s→m"}
 _DIR_COLOR = {"ms": BLUE, "sm": ORANGE}  # colored by sender: master blue, slave orange
-_COUNT_COLOR = {"late": YELLOW, "lost": RED, "duplicates": PURPLE, "rejected": GRAY}
+_COUNT_COLOR = {"late": YELLOW, "lost": RED, "duplicates": PURPLE, "rejected": GRAY,
+                "channel_dropped": BROWN, "channel_duplicated": PINK}
 _ROLE_COLOR = {"operator": BLUE, "channel": PURPLE, "slave": ORANGE}
 
 

@@ -6,7 +6,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from scipy.optimize import minimize
-
 from teleop.shared.dgpc import DGPC, DGPCConfig, DGPCDesign
 from teleop.shared.models import DiscreteMech, PlantParams
 from teleop.shared.scenario import builtin
@@ -69,7 +68,7 @@ def _state_space_cost(scen, ctrl: DGPC, hist, n, X_m0, e):
     in state space: independent of the polynomial predictions."""
     design = ctrl.D
     cfg = design.cfg
-    d, Hp, Hu = cfg.d, cfg.Hp, cfg.Hu
+    d, Hp = cfg.d, cfg.Hp
     env = design.model_params.env
     master = DiscreteMech.from_params(design.model_params.master, cfg.Ts)
     F_h_held = hist["F_h"][n - d - 1]

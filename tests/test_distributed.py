@@ -1,0 +1,177 @@
+"""Real OS processes, real Zenoh on loopback: `teleop run` against `teleop sim`."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from teleop.shared.node import GUARD_S
+from teleop.shared.orchestrate import free_port
+from teleop.shared.protocol import SlaveSample, encode
+
+TIMEOUT = 150
+
+
+def run(tmp: Path, *extra: str, channel: str | None = None, port: int | None = None,
+        name: str = "t") -> dict:
+    out = tmp / "out"
+    cmd = [sys.executable, "-m", "teleop.shared.cli", "run", "--scenario", "fast", "--out", str(out),
+           "--quiet", "--name", name, *extra]
+    if port:
+        cmd += ["--port", str(port)]
+    if channel:
+        cfg = tmp / "channel.toml"
+        cfg.write_text(channel)
+        cmd += ["--channel-config", str(cfg)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    s["_out"] = out
+    s["_stdout"] = r.stdout
+    return s
+
+
+def _counts_identity(s):
+    for d in ("ms", "sm"):
+        x = s[d]
+        assert x["sent"] == x["released"] + x["late"] + x["lost"], (d, x)
+        assert x["early"] == 0
+
+
+def _inject_garbage(port: int, name: str, stop: threading.Event, sent: list) -> None:
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    deadline = time.time() + 30
+    while time.time() < deadline and not stop.is_set():
+        try:
+            with zenoh.open(cfg) as s:
+                time.sleep(4.0)  # well inside the run
+                key = f"teleop/{name}/ms/rx"
+                bad = [b"\xc1garbage", b"", b"\x93\x01\x02\x03",
+                       encode(SlaveSample(seq=1, k=30, t_send=time.time(), x_s=9.0, v_s=0.0, F_e=0.0, u_s=0.0))]
+                for payload in bad:
+                    s.put(key, payload)
+                    sent.append(payload)
+                return
+        except zenoh.ZError:
+            time.sleep(0.2)
+
+
+def test_constant_delay_reproduces_sim_exactly_and_survives_garbage(tmp_path):
+    port = free_port()
+    stop = threading.Event()
+    sent: list = []
+    th = threading.Thread(target=_inject_garbage, args=(port, "g", stop, sent), daemon=True)
+    th.start()
+    s = run(tmp_path, port=port, name="g")
+    stop.set()
+    th.join(5)
+    _counts_identity(s)
+    for d in ("ms", "sm"):
+        assert s[d]["sent"] > 100
+        assert s[d]["released"] == s[d]["sent"] and s[d]["late"] == 0 and s[d]["lost"] == 0
+        assert s[d]["release_error_s"]["p99"] < 2e-3, s[d]["release_error_s"]
+        assert 0.25 <= s[d]["delay_s"]["min"] and s[d]["delay_s"]["max"] < 0.25 + GUARD_S
+    assert s["max_abs_diff_vs_sim_m"] <= 1e-6
+    assert len(sent) == 4
+    assert s["ms"]["rejected"] == 4, s["ms"]
+    assert s["ms"]["rejected_reasons"]  # decoder rejects by reason (the slave sample is a wrong type)
+    for role in ("operator", "slave"):
+        assert s["loops"][role]["ticks"] == s["steps"]
+    assert "max |x_s - x_s(teleop sim)|" in s["_stdout"]
+
+
+def test_jitter_below_h_reproduces_sim_exactly(tmp_path):
+    ch = ('[ms]\ndelay_s = 0.2\njitter = {kind = "uniform", half_width_s = 0.05}\n'
+          '[sm]\ndelay_s = 0.2\njitter = {kind = "uniform", half_width_s = 0.05}\n')
+    s = run(tmp_path, "--playout-h", "0.3", channel=ch)
+    _counts_identity(s)
+    for d in ("ms", "sm"):
+        assert s[d]["late"] == 0 and s[d]["lost"] == 0
+        dl = s[d]["delay_s"]
+        assert dl["min"] >= 0.15 and dl["max"] < 0.3 + GUARD_S and dl["max"] - dl["min"] > 0.05  # jitter was there
+        assert s[d]["channel"]["reordered"] >= 0
+    assert s["max_abs_diff_vs_sim_m"] <= 1e-6
+
+
+def test_loss_and_duplication_counts_match_the_channel(tmp_path):
+    ch = ('[ms]\ndelay_s = 0.25\nloss = {kind = "bernoulli", p = 0.1}\nduplicate = {p = 0.1}\n'
+          '[sm]\ndelay_s = 0.25\nloss = {kind = "gilbert_elliott", p_gb = 0.05, p_bg = 0.3}\n'
+          'duplicate = {p = 0.1}\n')
+    s = run(tmp_path, channel=ch)
+    _counts_identity(s)
+    for d in ("ms", "sm"):
+        x = s[d]
+        last_k = x["sent"]  # consumed k = 1 .. sent
+        dropped = [k for k in x["channel"]["dropped_k"] if 1 <= k <= last_k]
+        dups = [k for k in x["channel"]["duplicated_k"] if 1 <= k <= last_k]
+        assert len(dropped) > 3 and len(dups) > 3
+        assert x["lost"] == len(dropped), (d, x["lost"], dropped)
+        assert x["late"] <= 0.02 * x["sent"]  # timing only: the channel's own delay is exactly h
+        assert len(dups) <= x["duplicates"] <= len(x["channel"]["duplicated_k"])
+    assert s["concealed"]["master_at_slave"] == s["ms"]["lost"]
+    assert s["concealed"]["slave_at_operator"] == s["sm"]["lost"]
+    # concealment keeps the loop stable and close to the lossless run
+    assert s["max_error_m"] < 0.1 and s["rms_error_m"] < 0.3 * s["rms_lag_m"]
+
+
+def test_h_below_some_delays_late_samples_are_concealed(tmp_path):
+    ch = ('[ms]\ndelay_s = 0.2\njitter = {kind = "uniform", half_width_s = 0.1}\n'
+          '[sm]\ndelay_s = 0.25\n')
+    s = run(tmp_path, channel=ch)
+    _counts_identity(s)
+    ms = s["ms"]
+    assert ms["late"] > 5 and ms["lost"] == 0
+    assert s["concealed"]["master_at_slave"] == ms["late"]
+    # roughly the share of emulated delays above h + guard = 0.27 s: (0.3 - 0.27) / 0.2 = 15 %
+    assert 0.05 < ms["late"] / ms["sent"] < 0.4
+    assert s["sm"]["late"] == 0
+    assert np.isfinite(s["max_error_m"]) and s["max_error_m"] < 0.1
+    assert s["max_abs_diff_vs_sim_m"] > 0  # late samples are the only source of difference
+
+
+def test_recording_holds_all_three_processes_in_one_recording(tmp_path):
+    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.scenario import load
+    from teleop.shared.sim import simulate
+
+    s = run(tmp_path)
+    rr = read_scalars(s["_out"] / "recording.rrd")
+    assert rr.recording_ids == {s["recording_id"]}
+    assert rr.application_ids == {"teleop-dgpc"}
+    for path in ("/positions/x_m", "/forces/F_h",                # operator
+                 "/positions/x_s", "/control/u_s", "/network/ms/delay",   # slave
+                 "/network/ms/channel_dropped", "/timing/channel/period_error_ms",  # channel
+                 "/tracking/error"):
+        assert path in rr, path
+    sim = simulate(load("fast"))
+    np.testing.assert_allclose(rr["/positions/x_s"], sim.traces["x_s"], atol=1e-9)
+    np.testing.assert_allclose(rr["/positions/x_m"], sim.traces["x_m"], atol=1e-9)
+    png = (s["_out"] / "figure.png").read_bytes()
+    assert png[:4] == b"\x89PNG"
+
+
+def test_slave_refuses_an_unstable_tuning(tmp_path):
+    toml = tmp_path / "bad.toml"
+    toml.write_text('base = "paper-1"\n[dgpc]\nscaling = "si"\nR = 1.0\n')
+    r = subprocess.run([sys.executable, "-m", "teleop.shared.cli", "slave", "--scenario", str(toml)],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 2
+    assert "refusing to start" in r.stderr and "unstable" in r.stderr
+
+
+@pytest.mark.parametrize("body,msg", [("[xx]\n", "unknown table"), ("[ms]\ndelai_s = 1\n", "delai_s")])
+def test_channel_refuses_a_bad_config(tmp_path, body, msg):
+    from teleop.channel.emulator import load_config
+
+    p = tmp_path / "c.toml"
+    p.write_text(body)
+    with pytest.raises(ValueError, match=msg):
+        load_config(p, 0.25, 0.25)
