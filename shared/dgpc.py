@@ -6,9 +6,10 @@ Structure (our reading of the paper; ambiguities and choices in docs/paper-choic
   along the internal model's trajectory, u_s = M_s a + B_se v_hat + K_se y_hat, with a = gain * w.
   Nominally this turns the slave into the double integrator (11), y_s'' = w_s; when the internal
   model sits on the predicted master trajectory this *is* u_sref of (7).
-* Internal model structure (Morari): the model (11) runs inside the controller; y_p = y_s + e,
+* Internal model structure (Morari): the model runs inside the controller (the nominal slave under
+  the inversion, sampled exactly: the discrete counterpart of (11)); y_p = y_s + e,
   e = x_s(measured) - y_hat. All plant feedback enters through e, held constant over the horizon.
-* DGPC: CARIMA (14) of the double integrator; the master reference (15) predicted from the latest
+* DGPC: CARIMA (14) of that model; the master reference (15) predicted from the latest
   master sample, with F_h held constant (the paper's assumption) and the master's felt force
   F_e(.-h) taken from the slave's force history; cost (20); K_opt (29); receding horizon (30)-(31).
 
@@ -28,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from .models import DiscreteMech, MechParams, PlantParams, double_integrator, environment_force
+from .models import DiscreteMech, MechParams, PlantParams, environment_force
 from .poly import Diophantine, solve_diophantine, ss_to_poly
 
 Placement = Literal["slave", "operator"]
@@ -100,9 +101,9 @@ class DGPCDesign:
         d, Hw, Hp, Hu = c.d, c.Hw, c.Hp, c.Hu
         self.rows = np.arange(Hw, Hp + 1)
         Np = len(self.rows)
-        self.model = double_integrator(c.Ts, c.gain)
         self.master = DiscreteMech.from_params(self.model_params.master, c.Ts)
         self.slave_nominal = DiscreteMech.from_params(self.model_params.global_slave, c.Ts)
+        self.model = self.inverted_slave_model()
         # CARIMA (14) of the slave model (11) and (15) of the master (1).
         self.A_s, self.B_s = ss_to_poly(self.model.Ad, self.model.Bd, np.array([1.0, 0.0]))
         self.A_m, self.B_m = ss_to_poly(self.master.Ad, self.master.Bd, np.array([1.0, 0.0]))
@@ -170,6 +171,16 @@ class DGPCDesign:
                 self.est_phi[i - 1] = ce @ P
                 for cc in range(i):  # u(n-2d+cc) -> register index 2d-1-cc
                     self.est_psi[i - 1, n2 - 1 - cc] = ce @ (powers[i - 1 - cc] @ Bd)
+
+    def inverted_slave_model(self) -> DiscreteMech:
+        """The internal model: the nominal global slave (4) under the Pi-free inversion
+        u_s = M_s a + B_se v + K_se y held over each period, a = gain * w. In continuous time this is
+        exactly the double integrator (11); sampled, it is its exact discrete counterpart, so the
+        nominal plant and the model agree to rounding (e = 0) instead of drifting apart."""
+        gs = self.model_params.global_slave
+        Ad, Bd = self.slave_nominal.Ad, self.slave_nominal.Bd
+        k = np.array([[gs.K, gs.B]])
+        return DiscreteMech(Ad + Bd @ k, Bd * gs.M * self.cfg.gain)
 
     def _build_coupling(self) -> None:
         c, d, Hu, nc = self.cfg, self.cfg.d, self.cfg.Hu, self.nc
@@ -352,10 +363,10 @@ class DGPC:
         a = cfg.gain * w
         gs = D.model_params.global_slave
         u_s = gs.M * a + gs.B * self.vhat[0] + gs.K * self.yhat[0]  # Pi-free inversion, eq. (7) with y'' = w
-        # advance the internal model (11)
-        y_next = self.yhat[0] + cfg.Ts * self.vhat[0] + 0.5 * cfg.Ts**2 * a
-        self.vhat[0] += cfg.Ts * a
-        self._push(self.yhat, y_next)
+        # advance the internal model (11) as it is sampled (inverted_slave_model)
+        X = D.model.step(np.array([self.yhat[0], self.vhat[0]]), w)
+        self.vhat[0] = X[1]
+        self._push(self.yhat, X[0])
         self.wprev[0] = w
         self.dwprev[0] = dw
         self._push(self.us, u_s)

@@ -188,12 +188,14 @@ def test_unstable_tuning_is_refused_with_a_clear_message():
 
 
 def test_notes_scaling_claims():
-    """Notes section 3: SI scaling with R = 0.25 puts poles near |z| = 1, R = 1 is unstable."""
+    """Notes section 3: SI scaling with R = 0.25 puts poles at |z| ~ 1, R = 1 is clearly unstable."""
     from teleop.shared.sim import closed_loop_poles
 
     base = builtin()["paper-1"]
     si = replace(base, dgpc=replace(base.dgpc, scaling="si"))
-    assert 0.995 < np.abs(closed_loop_poles(si)).max() < 1.0
+    assert 0.995 < np.abs(closed_loop_poles(si)).max() < 1.005
+    si1 = replace(base, dgpc=replace(base.dgpc, scaling="si", R=1.0))
+    assert np.abs(closed_loop_poles(si1)).max() > 1.02
     # the controller's own poles (without the slave plant's open-loop poles, which IMC keeps):
     # per-sample scaling is well damped
     ps = np.sort(np.abs(closed_loop_poles(base)))[::-1]

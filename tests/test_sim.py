@@ -6,7 +6,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from teleop.shared.metrics import prediction_floor
 from teleop.shared.offline import metrics_of
 from teleop.shared.scenario import builtin, from_toml, load
@@ -42,6 +41,13 @@ def test_model_error_variants_are_stable_and_track(results, name):
     m = results[name]
     assert m["stable"]
     assert m["rms_error_m"] < 2.5 * m["prediction_floor_rms_m"]
+
+
+def test_internal_model_matches_the_nominal_plant():
+    """Nominal plant = model: the internal-model error e is zero to rounding (no drift)."""
+    res = simulate(builtin()["paper-1"])
+    assert np.abs(res.traces["e"]).max() < 1e-12
+    assert np.abs(simulate(builtin()["model-error-plus"]).traces["e"]).max() > 1e-3
 
 
 def test_baselines_track_worse(results):
