@@ -171,6 +171,9 @@ def run(a: argparse.Namespace) -> int:
         return 1
     from .summary import assemble, print_table
 
+    if not all((parts / f"{r}.json").exists() for r in ("operator", "slave")):
+        print("stopped before the run started: no summary", file=sys.stderr)
+        return 130 if interrupted else 1
     summary = assemble(out, scen, rid, channel=not a.no_channel, wall_s=time.time() - t_wall0)
     print_table(summary)
     print(f"wrote {out}/summary.json, {out}/figure.png, {out}/recording.rrd")

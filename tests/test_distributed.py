@@ -175,3 +175,26 @@ def test_channel_refuses_a_bad_config(tmp_path, body, msg):
     p.write_text(body)
     with pytest.raises(ValueError, match=msg):
         load_config(p, 0.25, 0.25)
+
+
+def test_ctrl_c_stops_cleanly_without_orphans(tmp_path):
+    import os
+    import signal
+
+    out = tmp_path / "out"
+    name = f"cc{os.getpid()}"
+    p = subprocess.Popen([sys.executable, "-m", "teleop.shared.cli", "run", "--scenario", "fast", "--duration",
+                          "60", "--out", str(out), "--quiet", "--name", name],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and not (out / "parts" / "operator.rrd").exists():
+        time.sleep(0.2)
+    time.sleep(4.0)  # running
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stdout + stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert 20 < s["steps"] < 1200  # a partial run, summarised
+    assert s["max_abs_diff_vs_sim_m"] <= 1e-6
+    left = subprocess.run(["pgrep", "-f", f"--name {name}"], capture_output=True, text=True, check=False)
+    assert left.stdout.strip() == "", "orphan processes: " + left.stdout
