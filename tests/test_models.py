@@ -2,7 +2,6 @@ import control
 import numpy as np
 import pytest
 from scipy.signal import cont2discrete, ss2tf
-
 from teleop.shared.models import DiscreteMech, MechParams, PlantParams, continuous_ss, double_integrator
 from teleop.shared.poly import ss_to_poly
 

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from teleop.shared.dgpc import DGPCConfig, DGPCDesign
 from teleop.shared.models import PlantParams
 from teleop.shared.poly import DELTA, padd, pmul, series_div, shift, solve_diophantine
