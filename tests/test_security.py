@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -45,13 +46,48 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
-@pytest.fixture(scope="module")
-def router(certs: Path) -> Iterator[str]:
-    ep = f"tls/127.0.0.1:{free_port()}"
-    opts = SessionOptions(config_file=DEPLOY / "zenoh" / "mtls" / "router.json5", listen=[ep],
-                          tls_ca=certs / "ca.pem", tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
-    with open_session(opts, "router"):
+def zenohd_binary() -> str | None:
+    return os.environ.get("TELEOP_ZENOHD") or shutil.which("zenohd")
+
+
+@pytest.fixture(scope="module", params=["python-router", "zenohd"])
+def router(request: pytest.FixtureRequest, certs: Path) -> Iterator[str]:
+    """The same deploy config served by the embedded Python router and, when installed, by zenohd
+    (`cargo install zenohd --version 1.10.2 --locked`; or TELEOP_ZENOHD=/path/to/zenohd)."""
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    config = DEPLOY / "zenoh" / "mtls" / "router.json5"
+    if request.param == "python-router":
+        opts = SessionOptions(config_file=config, listen=[ep], tls_ca=certs / "ca.pem",
+                              tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
+        with open_session(opts, "router"):
+            yield ep
+        return
+    zenohd = zenohd_binary()
+    if zenohd is None:
+        pytest.skip("zenohd not installed (cargo install zenohd --version 1.10.2 --locked)")
+    tls = {"root_ca_certificate": "ca.pem", "listen_certificate": "router.pem", "listen_private_key": "router-key.pem"}
+    cmd = [zenohd, "-c", str(config), "-l", ep]
+    for k, f in tls.items():
+        cmd.append(f"--cfg=transport/link/tls/{k}:{json.dumps(str(certs / f))}")
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and p.poll() is None:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        if p.poll() is not None:
+            pytest.fail(f"zenohd exited: {p.stderr.read()[-2000:]}")
         yield ep
+    finally:
+        p.terminate()
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 def client_opts(certs: Path, ep: str, cert_role: str | None) -> SessionOptions:
