@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = Node("channel", args)
     except SessionError as e:
-        print(f"teleop channel: {e}", file=sys.stderr)
+        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
         return 3
     except ValueError as e:
         print(f"teleop channel: {e}", file=sys.stderr)
@@ -166,16 +166,22 @@ def _run(node: Node, cfg: dict[str, ImpairmentConfig]) -> int:
     for d in dirs.values():
         d.tracker.sync(4)
         d.update_offset()
-        d.imp.set_start_time(start.epoch)
         d.tracker.start()
+    # outage windows are in each sender's clock; the epoch is in the operator's (or the local one)
+    if start.leader == "operator":
+        epoch_local = start.epoch - dirs["ms"].tracker.offset()
+    else:
+        epoch_local = start.epoch
+    dirs["ms"].imp.set_start_time(epoch_local + dirs["ms"].tracker.offset())
+    dirs["sm"].imp.set_start_time(epoch_local + dirs["sm"].tracker.offset())
     steps = min(scen.steps, start.steps)
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
-    end = start.epoch + steps * scen.Ts + max_delay + 0.5
+    end = epoch_local + steps * scen.Ts + max_delay + 0.5
     node.open_rerun()
     while not node.stop.wait(0.25) and time.time() < end:
         for d in dirs.values():
             d.update_offset()
-        n = int((time.time() - start.epoch) / scen.Ts)
+        n = int((time.time() - epoch_local) / scen.Ts)
         if n >= 0:
             vals: dict[str, float] = {}
             for k, d in dirs.items():

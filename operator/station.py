@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = Node("operator", args)
     except SessionError as e:
-        print(f"teleop operator: {e}", file=sys.stderr)
+        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
         return 3
     try:
         return _run(node)

@@ -38,6 +38,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench_main(args)
 
 
+def _cmd_summarize(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from .scenario import load
+    from .summary import assemble, print_table
+
+    scen = load(args.scenario)
+    if args.duration is not None:
+        scen = replace(scen, duration=args.duration)
+    s = assemble(args.out, scen, args.recording_id or "teleop-default", channel=not args.no_channel)
+    print_table(s)
+    return 0
+
+
 def _cmd_router(args: argparse.Namespace) -> int:
     from .session import SessionError, SessionOptions, run_router
 
@@ -87,6 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
     SessionOptions.add_arguments(s)
     s.set_defaults(func=_cmd_router)
 
+    s = sub.add_parser("summarize", help="summary.json, figure and recording from the processes' result files")
+    s.add_argument("--out", type=Path, required=True, help="folder whose parts/ the processes wrote (--out DIR/parts)")
+    s.add_argument("--scenario", default="paper-1")
+    s.add_argument("--duration", type=float, default=None)
+    s.add_argument("--recording-id", default=None)
+    s.add_argument("--no-channel", action="store_true")
+    s.set_defaults(func=_cmd_summarize)
+
     s = sub.add_parser("bench", help="benchmarks: DGPC step, whole paper-1 run")
     s.add_argument("--repeat", type=int, default=20)
     s.set_defaults(func=_cmd_bench)
@@ -94,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import faulthandler
+    import signal
+
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` dumps every thread's stack
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

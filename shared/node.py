@@ -22,11 +22,12 @@ import numpy as np
 from .clocksync import ClockEstimator
 from .playout import PlayoutBuffer
 from .protocol import Decoder, Keys
+from .rt import sleep as rt_sleep
 from .scenario import Scenario, load
 from .session import ClockClient, SessionOptions, open_session, serve_clock
 
 ROLES = ("operator", "channel", "slave")
-GUARD_S = 0.020  # release guard after t_send + h: covers transport and scheduling (docs/timing.md)
+GUARD_S = 0.030  # release guard after t_send + h: covers transport and scheduling (docs/timing.md)
 SPIN_S = 0.0005  # the playout thread spins (yielding) for the last half millisecond before a release
 SWITCH_INTERVAL_S = 0.0005  # GIL hand-over: the default 5 ms would delay the playout thread
 
@@ -232,9 +233,10 @@ class PlayoutWorker:
                 self.cv.wait(None if t is None else min(t - now - SPIN_S, 0.5))
 
     def take(self, k: int) -> Any:
+        """At the consumer's tick for k: the sample, released on time or (early, counted) now."""
         with self.cv:
             self.buf.release_due(self.clock())
-            return self.buf.take(k)
+            return self.buf.take(k, force=True)
 
     def set_clock_offset(self, offset: float) -> None:
         with self.cv:
@@ -284,7 +286,7 @@ class ClockTracker:
         ok = 0
         for _ in range(n):
             ok += self.exchange()
-            time.sleep(0.01)
+            rt_sleep(0.01)
         return ok > 0
 
     def start(self) -> None:

@@ -208,10 +208,14 @@ class PlayoutBuffer(Generic[S]):
 
     # --- consumer side ----------------------------------------------------------------------------
 
-    def take(self, k: int) -> S | None:
+    def take(self, k: int, force: bool = False) -> S | None:
         """The released sample for step k, or None (missing: the caller conceals it).
 
         k must increase from call to call; samples for a skipped k are discarded (`skipped`).
+        A sample that arrived but whose release instant has not come yet is `early`: with
+        force=False it is dropped (None); with force=True it is released now and returned. Release
+        instants follow t_send, so a sender whose loop created the sample late pushes its release
+        past the consumer's tick although the network delivered it in time; force=True keeps it.
         """
         if self._last_taken is not None and k <= self._last_taken:
             raise ValueError(f"take({k}) after take({self._last_taken}): k must increase")
@@ -227,8 +231,11 @@ class PlayoutBuffer(Generic[S]):
         if sample is not None:
             self.taken_ok += 1
             return sample
-        if self._buffered.pop(k, None) is not None:
+        early = self._buffered.pop(k, None)
+        if early is not None:
             self.early += 1
+            if force:
+                return early
         elif k in self._late_pending:
             del self._late_pending[k]
             self.late += 1

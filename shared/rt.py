@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,9 +34,19 @@ class PeriodStats:
         return {"ticks": self.ticks, "missed_deadlines": self.missed, "period_error_ms": s}
 
 
+_NEVER = threading.Event()
+
+
+def sleep(seconds: float) -> None:
+    """time.sleep through a timed wait: libfaketime 0.9.10 breaks Python's clock_nanosleep when it
+    fakes only CLOCK_REALTIME (FAKETIME_DONT_FAKE_MONOTONIC=1, the mode our skewed-clock tests use)."""
+    if seconds > 0:
+        _NEVER.wait(seconds)
+
+
 class Ticker:
     def __init__(self, epoch: float, Ts: float, clock: Callable[[], float] = time.time,
-                 sleep: Callable[[float], None] = time.sleep):
+                 sleep: Callable[[float], None] = sleep):
         self.epoch, self.Ts, self.clock, self._sleep = epoch, Ts, clock, sleep
         self.stats = PeriodStats(Ts)
         self._due = epoch
@@ -48,7 +59,7 @@ class Ticker:
             remaining = self._due - self.clock()
             if remaining <= 0:
                 break
-            # sleep most of it, then spin briefly: time.sleep overshoots by ~0.1 ms
+            # sleep most of it, then spin briefly: a timed wait overshoots by ~0.1 ms
             self._sleep(remaining - 0.0005 if remaining > 0.002 else 0.0)
         self._start = self.clock()
         return self._start

@@ -35,6 +35,12 @@ import zenoh
 from teleop.shared.clocksync import ClockEstimator
 
 log = logging.getLogger(__name__)
+_NEVER = threading.Event()
+
+
+def _sleep(seconds: float) -> None:
+    # not time.sleep: see teleop.shared.rt.sleep (libfaketime with a real monotonic clock)
+    _NEVER.wait(seconds)
 
 MODES = ("peer", "client", "router")
 # Roles whose certificate CN the router's access control matches on (deploy/zenoh/mtls/router.json5).
@@ -466,7 +472,7 @@ def _wait_reachable(targets: list, timeout_s: float) -> tuple[str, tuple[str, st
             ep, why = reasons[0]
             hint = " — is the router running?" if "refused" in why else ""
             raise SessionError(f"cannot reach router {ep}: {why}{hint}")
-        time.sleep(0.2)
+        _sleep(0.2)
 
 
 def _diagnose(mode: str, err: Exception, connect: list, listen: list, tls: dict) -> str:
@@ -587,5 +593,5 @@ class ClockClient:
         for i in range(n):
             self.exchange()
             if i + 1 < n:
-                time.sleep(interval_s)
+                _sleep(interval_s)
         return self.estimator

@@ -22,10 +22,10 @@ def _direction(rx: dict, sent_by_sender: int, d: int, steps_rx: int, channel: di
     consumed = max(0, min(steps_rx - 1 - d, sent_by_sender))
     out = {
         "sent": consumed,
-        "released": rx["taken_ok"],
+        "released": rx["taken_ok"] + rx["early"],
+        "released_at_tick": rx["early"],  # arrived in time, but its sender created it late (docs/timing.md)
         "late": rx["late"],
         "lost": rx["lost"],
-        "early": rx["early"],
         "duplicates": rx["duplicate"],
         "rejected": rx["rejected_decode"] + rx["wrong_type"] + rx["rejected"],
         "rejected_reasons": rx["rejected_reasons"],
@@ -34,7 +34,7 @@ def _direction(rx: dict, sent_by_sender: int, d: int, steps_rx: int, channel: di
         "playout_delay_s": rx["playout_delay"],
         "clock_offset_s": rx["offset"],
     }
-    out["identity_ok"] = out["sent"] == out["released"] + out["late"] + out["lost"] + out["early"]
+    out["identity_ok"] = out["sent"] == out["released"] + out["late"] + out["lost"]
     if channel is not None:
         out["channel"] = channel
     return out

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = Node("slave", args)
     except SessionError as e:
-        print(f"teleop slave: {e}", file=sys.stderr)
+        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
         return 3
     try:
         return _run(node)

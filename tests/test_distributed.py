@@ -40,7 +40,7 @@ def _counts_identity(s):
     for d in ("ms", "sm"):
         x = s[d]
         assert x["sent"] == x["released"] + x["late"] + x["lost"], (d, x)
-        assert x["early"] == 0
+        assert x["identity_ok"]
 
 
 def _inject_garbage(port: int, name: str, stop: threading.Event, sent: list) -> None:
@@ -130,8 +130,8 @@ def test_h_below_some_delays_late_samples_are_concealed(tmp_path):
     ms = s["ms"]
     assert ms["late"] > 5 and ms["lost"] == 0
     assert s["concealed"]["master_at_slave"] == ms["late"]
-    # roughly the share of emulated delays above h + guard = 0.27 s: (0.3 - 0.27) / 0.2 = 15 %
-    assert 0.05 < ms["late"] / ms["sent"] < 0.4
+    # roughly the share of emulated delays above h + guard = 0.28 s: (0.3 - 0.28) / 0.2 = 10 %
+    assert 0.03 < ms["late"] / ms["sent"] < 0.3
     assert s["sm"]["late"] == 0
     assert np.isfinite(s["max_error_m"]) and s["max_error_m"] < 0.1
     assert s["max_abs_diff_vs_sim_m"] > 0  # late samples are the only source of difference

@@ -200,6 +200,18 @@ def test_stale_for_skipped_k_is_not_late():
     check_identities(buf2)
 
 
+def test_forced_take_returns_an_early_sample():
+    buf = PlayoutBuffer(H, GUARD)
+    s0 = sample(0)
+    buf.push(s0, 0.1)
+    assert buf.take(0, force=True) is s0  # arrived in time, release instant not reached: kept
+    st = buf.stats()
+    assert st["early"] == 1 and st["taken_ok"] == 0 and st["depth"] == 0 and st["lost"] == 0
+    assert buf.take(1, force=True) is None and buf.stats()["lost"] == 1
+    assert buf.release_due(10.0) == []  # the forced one is not released a second time
+    check_identities(buf)
+
+
 def test_take_before_release_is_early():
     buf = PlayoutBuffer(H, GUARD)
     buf.push(sample(0), 0.1)
