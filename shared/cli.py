@@ -61,7 +61,7 @@ def _cmd_router(args: argparse.Namespace) -> int:
     try:
         return run_router(opts)
     except SessionError as e:
-        print(f"teleop router: {e}", file=sys.stderr)
+        print(f"teleop {e}", file=sys.stderr)
         return 3
 
 
