@@ -57,7 +57,8 @@ class Direction:
         self.name = name
         self.imp = Impairment(cfg, seed)
         self.decoder = Decoder()
-        self.heap: list[tuple[float, int, bytes]] = []
+        self.heap: list[tuple[float, int, bytes, int, float]] = []
+        self.applied_by_k: dict[int, float] = {}
         self.cv = threading.Condition()
         self._n = 0
         self._stop = False
@@ -84,16 +85,18 @@ class Direction:
                 self.duplicated_k.append(msg.k)
             for t in times:
                 self._n += 1
-                heapq.heappush(self.heap, (t, self._n, payload))
+                heapq.heappush(self.heap, (t, self._n, payload, msg.k, msg.t_send + self.imp.offset))
             self.cv.notify()
 
     def _run(self) -> None:
         with self.cv:
             while not self._stop:
                 if self.heap and self.heap[0][0] <= time.time():
-                    t, _, payload = heapq.heappop(self.heap)
+                    t, _, payload, k, t_send_local = heapq.heappop(self.heap)
                     self.pub.put(payload)
-                    self.errors.append(time.time() - t)
+                    now = time.time()
+                    self.errors.append(now - t)
+                    self.applied_by_k.setdefault(k, now - t_send_local)  # delay actually applied
                     continue
                 timeout = min(self.heap[0][0] - time.time(), 0.5) if self.heap else 0.5
                 self.cv.wait(max(timeout, 0.0))
@@ -114,6 +117,7 @@ class Direction:
             s["pending"] = len(self.heap)
             s["dropped_k"] = list(self.dropped_k)
             s["duplicated_k"] = list(self.duplicated_k)
+            s["applied_delay_by_k"] = {str(k): v for k, v in sorted(self.applied_by_k.items())}
             s["forward_error_ms"] = summary_stats([e * 1e3 for e in self.errors])
         s["clock"] = self.tracker.snapshot()
         return s

@@ -4,10 +4,12 @@ force profile, feels F_e played out at constant h, publishes master samples at T
 from __future__ import annotations
 
 import argparse
+import contextlib
 import resource
 import sys
 import time
 
+import msgpack
 import numpy as np
 from teleop.shared.conceal import SlaveConcealer
 from teleop.shared.node import ClockTracker, Node, PlayoutWorker, add_common_args
@@ -15,6 +17,29 @@ from teleop.shared.protocol import MasterSample, SlaveSample, encode
 from teleop.shared.rt import Ticker
 from teleop.shared.session import SessionError
 from teleop.shared.sim import MasterStation
+
+
+class PeerEstimate:
+    """The slave's own estimate of (operator - slave), from its status messages."""
+
+    def __init__(self) -> None:
+        self.offset: float | None = None
+        self.bound = float("inf")
+
+    def on_status(self, sample: object) -> None:
+        with contextlib.suppress(Exception):
+            m = msgpack.unpackb(sample.payload.to_bytes())
+            if m.get("clock_offset") is not None and m.get("clock_bound") is not None:
+                self.offset, self.bound = float(m["clock_offset"]), float(m["clock_bound"])
+
+
+def best_offset(tracker: ClockTracker, peer: PeerEstimate) -> float:
+    """operator - slave from whichever side has the tighter bound (both estimate the same pair of
+    clocks; a busy or instrumented process sees longer round trips)."""
+    own = tracker.snapshot()
+    if peer.offset is not None and peer.bound < own["bound"]:
+        return peer.offset
+    return -own["offset"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,8 +73,13 @@ def _run(node: Node) -> int:
     pub = node.session.declare_publisher(keys.ms_tx, express=True)
     tracker = ClockTracker(node.session, keys.clock("slave"))
     node.on_close(tracker.close)
+    peer_est = PeerEstimate()
+    peer_sub = node.session.declare_subscriber(keys.status("slave"), peer_est.on_status)
+    node.on_close(peer_sub.undeclare)
     node.open_rerun()
-    start = node.wait_start(peers=["slave"] + ([] if args.direct else ["channel"]))
+    # leading: sync to the slave's clock while everything is idle, before the start
+    start = node.wait_start(peers=["slave"] + ([] if args.direct else ["channel"]),
+                            before_start=lambda: tracker.sync(16))
     if start is None:
         print("teleop operator: no start message (is the leader running?)", file=sys.stderr)
         return 4
@@ -68,7 +98,7 @@ def _run(node: Node) -> int:
             break
         ticker.wait(n)
         if n % 10 == 0 and tracker.has_estimate():
-            fb.set_clock_offset(-tracker.offset())  # receiver - sender
+            fb.set_clock_offset(best_offset(tracker, peer_est))  # receiver - sender
         j = n - d
         delay = np.nan
         concealed = 0.0
@@ -79,7 +109,7 @@ def _run(node: Node) -> int:
             if s is not None:
                 conceal.use(np.array([s.x_s, s.v_s, s.F_e, s.u_s]))
                 F_ef = s.F_e
-                delay = fb.buf.last_delay if fb.buf.last_delay is not None else np.nan
+                delay = fb.delay_by_k.get(j, np.nan)
             else:
                 F_ef = float(conceal.conceal()[2])
                 concealed = 1.0
@@ -107,6 +137,8 @@ def _run(node: Node) -> int:
     result = {"role": "operator", "steps": n_done, "h_s": d * Ts, "d": d, "epoch": start.epoch,
               "sent": n_done, "timing": ticker.stats.summary(), "feedback": fb.stats(),
               "concealed": conceal.concealed, "clock": tracker.snapshot(),
+              "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
+                             "slave_bound": peer_est.bound},
               "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)}
     node.write_result(result, {k: v[:n_done] for k, v in tr.items()})
     return 0 if n_done == N else 130

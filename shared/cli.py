@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import sys
 from pathlib import Path
@@ -119,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     import faulthandler
     import signal
 
-    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` dumps every thread's stack
+    with contextlib.suppress(io.UnsupportedOperation, ValueError, AttributeError):  # no real stderr (tests)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` dumps every thread's stack
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import signal
 import sys
 import threading
@@ -105,8 +106,10 @@ class Node:
         fields.setdefault("t", time.time())
         self._status_pub.put(msgpack.packb(fields, use_bin_type=True))
 
-    def wait_start(self, peers: list[str] | None = None) -> Start | None:
-        """Announce readiness until the start message arrives (or lead it when --lead)."""
+    def wait_start(self, peers: list[str] | None = None,
+                   before_start: Callable[[], Any] | None = None) -> Start | None:
+        """Announce readiness until the start message arrives (or lead it when --lead: once every
+        peer is ready, call before_start, then publish the start)."""
         deadline = time.time() + self.args.wait_start
         ready: set[str] = set()
         sub = None
@@ -121,6 +124,9 @@ class Node:
             while not self.stop.is_set() and time.time() < deadline:
                 self.publish_status(state="ready")
                 if self.args.lead and set(peers or []) <= ready:
+                    if before_start is not None:
+                        before_start()
+                        before_start = None
                     publish_start(self.session, self.keys, self.scen.steps, leader=self.role)
                 if self._start_ev.wait(0.2):
                     return self._start
@@ -159,7 +165,10 @@ class Node:
         if self.tlog is not None:
             self.tlog.close()
         if self.rec is not None:
-            self.rec.flush()
+            try:
+                self.rec.flush()
+            except RuntimeError as e:  # a viewer that went away must not cost the results
+                print(f"rerun: {e}", file=sys.stderr)
             self.rec.disconnect()
         self.session.close()
 
@@ -197,6 +206,7 @@ class PlayoutWorker:
         self.wrong_type = 0
         self._stop = False
         self.expect: type | None = None
+        self.delay_by_k: dict[int, float] = {}  # reconstructed one-way delay of each step's sample
         self.sub = session.declare_subscriber(key, self._on_sample)
         self.thread = threading.Thread(target=self._run, name=f"playout:{key}", daemon=True)
         self.thread.start()
@@ -210,7 +220,8 @@ class PlayoutWorker:
             self.wrong_type += 1
             return
         with self.cv:
-            self.buf.push(msg, t_arr)
+            if self.buf.push(msg, t_arr) in ("accepted", "late"):
+                self.delay_by_k[msg.k] = t_arr - (msg.t_send + self.buf.offset)
             self.cv.notify()
 
     def _run(self) -> None:
@@ -226,7 +237,7 @@ class PlayoutWorker:
                     self.cv.release()
                     try:
                         while self.clock() < t:
-                            time.sleep(0)
+                            os.sched_yield()  # releases the GIL; not time.sleep(0) (libfaketime)
                     finally:
                         self.cv.acquire()
                     continue
@@ -265,7 +276,7 @@ class ClockTracker:
     the estimator, never an exchange in flight (a silent peer must not stall the caller)."""
 
     def __init__(self, session: Any, key: str, clock: Callable[[], float] = time.time,
-                 interval_s: float = 0.5):
+                 interval_s: float = 0.25):
         self.client = ClockClient(session, key, clock=clock, timeout_s=0.5)
         self.est = ClockEstimator()
         self.clock = clock

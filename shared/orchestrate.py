@@ -187,10 +187,17 @@ def _rerun_sink(a: argparse.Namespace, rid: str) -> str | None:
         import rerun as rr
 
         port = free_port()
+        rr.init("teleop-dgpc", recording_id=rid)  # without a global recording spawn() is ignored
         if a.viewer:
-            rr.spawn(port=port, connect=False, hide_welcome_screen=True)
-            return f"rerun+http://127.0.0.1:{port}/proxy"
-        rr.init("teleop-dgpc", recording_id=rid)
+            if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+                raise ValueError("--viewer needs a display (DISPLAY is not set): use --serve-web, "
+                                 "--connect URL, or open the saved recording.rrd with `rerun` later")
+            from .rerun_log import _rerun_executable
+
+            rr.spawn(port=port, connect=False, hide_welcome_screen=True, executable_path=_rerun_executable())
+            url = f"rerun+http://127.0.0.1:{port}/proxy"
+            rr.send_blueprint(blueprint_for_live())
+            return url
         url = rr.serve_grpc(grpc_port=port)
         web_port = free_port()
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
@@ -199,6 +206,12 @@ def _rerun_sink(a: argparse.Namespace, rid: str) -> str | None:
         print(f"rerun web viewer: http://127.0.0.1:{web_port}/?url={quote(url, safe='')}", file=sys.stderr)
         return url
     return None
+
+
+def blueprint_for_live():
+    from .rerun_log import blueprint
+
+    return blueprint(window_s=20.0)
 
 
 def _status(line: str) -> None:

@@ -101,7 +101,7 @@ def _run(node: Node) -> int:
             s = ms_in.take(j)
             if s is not None:
                 ms = conceal.use(np.array([s.x_m, s.v_m, s.F_h, s.F_e_felt]))
-                delay = ms_in.buf.last_delay if ms_in.buf.last_delay is not None else np.nan
+                delay = ms_in.delay_by_k.get(j, np.nan)
             else:
                 # felt at the master over step j-1: F_e(j-1-d_sm) as this slave sent it
                 i = j - 1 - d_sm
@@ -131,7 +131,8 @@ def _run(node: Node) -> int:
             vals.update({"/clock/offset": snap["offset"], "/clock/bound": snap["bound"],
                          "/clock/skew_ppm": snap["skew_ppm"]})
             node.publish_status(state="running", n=n, x_s=float(tr["x_s"][n]), late=st.late, lost=st.lost,
-                                delay=None if np.isnan(delay) else float(delay))
+                                delay=None if np.isnan(delay) else float(delay),
+                                clock_offset=snap["offset"], clock_bound=snap["bound"])
         node.log(n, vals)
         n_done = n + 1
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)

@@ -78,4 +78,5 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
     s = assemble(out, scen, f"teleop-{name}", channel=channel)
     s["_parts"] = parts
     s["_slave"] = json.loads((parts / "slave.json").read_text())
+    s["_operator"] = json.loads((parts / "operator.json").read_text())
     return s

@@ -108,17 +108,27 @@ def test_operator_clock_shifted_offset_delays_and_reproduction(tmp_path, faketim
           f"{est['offset']:.6f} s (bound {est['bound'] * 1e3:.3f} ms, rtt_min {est['rtt_min'] * 1e3:.3f} ms); "
           f"operator estimates {back['offset']:.6f} s (bound {back['bound'] * 1e3:.3f} ms, rtt_min {back['rtt_min'] * 1e3:.3f} ms, n {back['n_exchanges']})")
     assert abs(est["offset"] - SHIFT) < 1e-3
-    assert abs(back["offset"] + SHIFT) < 1e-3
-    # reconstructed one-way delays against the channel's emulated ones (exactly H from t_send): what is
-    # left is the channel's forwarding error and transport (~ half the best round trip), both small
-    for d, tr in (("ms", est), ("sm", back)):
-        x = s[d]
-        fwd = x["channel"]["forward_error_ms"]["median"] * 1e-3
-        excess = x["delay_s"]["median"] - (H + fwd + tr["rtt_min"] / 2)
-        print(f"  {d}: reconstructed delay median {x['delay_s']['median'] * 1e3:.3f} ms, "
-              f"channel emulated {H * 1e3:.0f} ms, excess after transport {excess * 1e3:+.3f} ms")
-        assert abs(excess) < 1e-3, (d, x["delay_s"], fwd, tr["rtt_min"])
-        assert abs(x["delay_s"]["median"] - H) < 3e-3
+    # the operator's own estimate (its process is the instrumented one) stays within its own bound,
+    # and its playout uses the tighter of the two estimates
+    assert abs(back["offset"] + SHIFT) <= back["bound"]
+    assert abs(s["_operator"]["clock_used"]["offset_operator_minus_slave"] - SHIFT) < 1e-3
+    # reconstructed one-way delays against the delays the channel actually applied, sample by sample:
+    # what is left is transport from the channel to the receiver and the two offset estimates' errors
+    import numpy as np
+
+    parts = s["_parts"]
+    for d, rx_role, col in (("ms", "slave", "ms_delay"), ("sm", "operator", "sm_delay")):
+        rec = np.load(parts / f"{rx_role}.npz")[col]
+        dd = round(s[f"h_{d}_s"] / 0.05)
+        applied = s[d]["channel"]["applied_delay_by_k"]
+        diffs = np.array([rec[n] - applied[str(n - dd)] for n in range(dd + 1, len(rec))
+                          if str(n - dd) in applied and np.isfinite(rec[n])])
+        q50, q95 = np.percentile(diffs, [50, 95])
+        print(f"  {d}: {len(diffs)} samples, reconstructed - applied: median {q50 * 1e3:+.3f} ms, "
+              f"p95 {q95 * 1e3:+.3f} ms, min {diffs.min() * 1e3:+.3f} ms")
+        assert len(diffs) > 100
+        assert abs(q50) < 1e-3 and diffs.min() > -1e-3, (d, q50, diffs.min())
+        assert q95 < 3e-3  # transport bursts on a loaded 2-core machine, not clock error
 
 
 @pytest.fixture(scope="module")

@@ -44,7 +44,9 @@ def _close(rec) -> None:
 
 
 def test_entity_list_is_the_agreed_one() -> None:
-    assert set(rl.ENTITIES) == set(BRIEF_PATHS)
+    # plus the channel's own counters per direction
+    channel = {f"/network/{d}/channel_{c}" for d in ("ms", "sm") for c in ("dropped", "duplicated")}
+    assert set(rl.ENTITIES) == set(BRIEF_PATHS) | channel
     assert all(name and len(color) == 3 for name, color in rl.STYLES.values())
 
 
