@@ -14,9 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from teleop.shared.impairments import Impairment, ImpairmentConfig
-from teleop.shared.node import ClockTracker, Node, add_common_args
+from teleop.shared.node import ClockTracker, Node, add_common_args, run_role
 from teleop.shared.protocol import Decoder
-from teleop.shared.session import SessionError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -132,27 +131,12 @@ class Direction:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        node = Node("channel", args)
-    except SessionError as e:
-        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
-        return 3
-    except ValueError as e:
-        print(f"teleop channel: {e}", file=sys.stderr)
-        return 2
-    try:
-        try:
-            cfg = load_config(args.channel_config, node.scen.delay_ms, node.scen.delay_sm)
-        except ValueError as e:
-            print(f"teleop channel: {e}", file=sys.stderr)
-            return 2
-        return _run(node, cfg)
-    finally:
-        node.close()
+    return run_role("channel", args, _run)
 
 
-def _run(node: Node, cfg: dict[str, ImpairmentConfig]) -> int:
+def _run(node: Node) -> int:
     args, keys, scen = node.args, node.keys, node.scen
+    cfg = load_config(args.channel_config, scen.delay_ms, scen.delay_sm)
     node.install_signals()
     dirs = {
         "ms": Direction(node, "ms", keys.ms_tx, keys.ms_rx, cfg["ms"], args.seed, "operator"),

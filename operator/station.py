@@ -12,10 +12,9 @@ import time
 import msgpack
 import numpy as np
 from teleop.shared.conceal import SlaveConcealer
-from teleop.shared.node import ClockTracker, Node, PlayoutWorker, add_common_args
+from teleop.shared.node import ClockTracker, Node, PlayoutWorker, add_common_args, playout_steps, run_role
 from teleop.shared.protocol import MasterSample, SlaveSample, encode
 from teleop.shared.rt import Ticker
-from teleop.shared.session import SessionError
 from teleop.shared.sim import MasterStation
 
 
@@ -47,26 +46,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        node = Node("operator", args)
-    except SessionError as e:
-        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
-        return 3
-    try:
-        return _run(node)
-    finally:
-        node.close()
+    return run_role("operator", args, _run)
 
 
 def _run(node: Node) -> int:
     args, scen, keys = node.args, node.scen, node.keys
     node.install_signals()
     Ts, N = scen.Ts, scen.steps
-    h = args.playout_h if args.playout_h is not None else scen.delay_sm
-    d = round(h / Ts)
-    if abs(d * Ts - h) > 1e-9:
-        print(f"teleop operator: --playout-h {h} must be a multiple of Ts = {Ts}", file=sys.stderr)
-        return 2
+    d = playout_steps(args, scen.delay_sm, Ts)
     fb = PlayoutWorker(node.session, keys.sm_rx, d * Ts)
     fb.expect = SlaveSample
     node.on_close(fb.close)

@@ -25,7 +25,7 @@ from .playout import PlayoutBuffer
 from .protocol import Decoder, Keys
 from .rt import sleep as rt_sleep
 from .scenario import Scenario, load
-from .session import ClockClient, SessionOptions, open_session, serve_clock
+from .session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 
 ROLES = ("operator", "channel", "slave")
 GUARD_S = 0.030  # release guard after t_send + h: covers transport and scheduling (docs/timing.md)
@@ -174,6 +174,35 @@ class Node:
 
     def on_close(self, fn: Callable[[], Any]) -> None:
         self._closers.append(fn)
+
+
+def run_role(role: str, args: argparse.Namespace, body: Callable[[Node], int]) -> int:
+    """Open the role's node, run body, always close: one-line errors and distinct exit codes
+    (2: bad configuration, 3: no session)."""
+    try:
+        node = Node(role, args)
+    except SessionError as e:
+        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
+        return 3
+    except ValueError as e:
+        print(f"teleop {role}: {e}", file=sys.stderr)
+        return 2
+    try:
+        return body(node)
+    except ValueError as e:
+        print(f"teleop {role}: {e}", file=sys.stderr)
+        return 2
+    finally:
+        node.close()
+
+
+def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:
+    """The constant playout delay in samples: --playout-h, else the scenario's delay."""
+    h = args.playout_h if args.playout_h is not None else default_h
+    d = round(h / Ts)
+    if h < 0 or abs(d * Ts - h) > 1e-9:
+        raise ValueError(f"--playout-h {h} must be a non-negative multiple of Ts = {Ts}")
+    return d
 
 
 def publish_start(session: Any, keys: Keys, steps: int, leader: str, lead_s: float = 0.5,

@@ -10,10 +10,9 @@ import time
 
 import numpy as np
 from teleop.shared.conceal import MasterConcealer
-from teleop.shared.node import ClockTracker, Node, PlayoutWorker, add_common_args
+from teleop.shared.node import ClockTracker, Node, PlayoutWorker, add_common_args, playout_steps, run_role
 from teleop.shared.protocol import MasterSample, SlaveSample, encode
 from teleop.shared.rt import Ticker
-from teleop.shared.session import SessionError
 from teleop.shared.sim import SlavePlant, UnstableTuning, check_stability, make_controller
 
 
@@ -34,26 +33,14 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, UnstableTuning) as e:
         print(f"teleop slave: refusing to start: {e}", file=sys.stderr)
         return 2
-    try:
-        node = Node("slave", args)
-    except SessionError as e:
-        print(f"teleop {e}", file=sys.stderr)  # one line: "<role>: why - what to do"
-        return 3
-    try:
-        return _run(node)
-    finally:
-        node.close()
+    return run_role("slave", args, _run)
 
 
 def _run(node: Node) -> int:
     args, scen, keys = node.args, node.scen, node.keys
     node.install_signals()
     Ts, N = scen.Ts, scen.steps
-    h = args.playout_h if args.playout_h is not None else scen.delay_ms
-    d = round(h / Ts)
-    if abs(d * Ts - h) > 1e-9:
-        print(f"teleop slave: --playout-h {h} must be a multiple of Ts = {Ts}", file=sys.stderr)
-        return 2
+    d = playout_steps(args, scen.delay_ms, Ts)
     d_sm = scen.samples(scen.delay_sm)
     ms_in = PlayoutWorker(node.session, keys.ms_rx, d * Ts)
     ms_in.expect = MasterSample
