@@ -78,7 +78,8 @@ def test_constant_delay_reproduces_sim_exactly_and_survives_garbage(tmp_path):
         assert s[d]["sent"] > 100
         assert s[d]["released"] == s[d]["sent"] and s[d]["late"] == 0 and s[d]["lost"] == 0
         assert s[d]["release_error_s"]["p99"] < 2e-3, s[d]["release_error_s"]
-        assert 0.25 <= s[d]["delay_s"]["min"] and s[d]["delay_s"]["max"] < 0.25 + GUARD_S
+        # reconstructed = emulated + transport, +/- the clock-offset estimate's error (sub-ms)
+        assert 0.25 - 1e-3 <= s[d]["delay_s"]["min"] and s[d]["delay_s"]["max"] < 0.25 + GUARD_S
     assert s["max_abs_diff_vs_sim_m"] <= 1e-6
     assert len(sent) == 4
     assert s["ms"]["rejected"] == 4, s["ms"]

@@ -123,11 +123,13 @@ def test_operator_clock_shifted_offset_delays_and_reproduction(tmp_path, faketim
         applied = s[d]["channel"]["applied_delay_by_k"]
         diffs = np.array([rec[n] - applied[str(n - dd)] for n in range(dd + 1, len(rec))
                           if str(n - dd) in applied and np.isfinite(rec[n])])
-        q50, q95 = np.percentile(diffs, [50, 95])
+        q5, q50, q95 = np.percentile(diffs, [5, 50, 95])
         print(f"  {d}: {len(diffs)} samples, reconstructed - applied: median {q50 * 1e3:+.3f} ms, "
-              f"p95 {q95 * 1e3:+.3f} ms, min {diffs.min() * 1e3:+.3f} ms")
+              f"p5 {q5 * 1e3:+.3f} ms, p95 {q95 * 1e3:+.3f} ms, min {diffs.min() * 1e3:+.3f} ms")
         assert len(diffs) > 100
-        assert abs(q50) < 1e-3 and diffs.min() > -1e-3, (d, q50, diffs.min())
+        # within 1 ms: transport is >= 0, so what falls below is the two offset estimates' error
+        assert abs(q50) < 1e-3 and q5 > -1e-3, (d, q5, q50)
+        assert diffs.min() > -2e-3
         assert q95 < 3e-3  # transport bursts on a loaded 2-core machine, not clock error
 
 
