@@ -61,7 +61,11 @@ class Status:
         except Exception:  # noqa: BLE001 - status is informational
             return
         with self.lock:
-            self.last[m.get("role", "?")] = m
+            role = m.get("role", "?")
+            if m.get("state") == "done":  # keep the last running numbers on the status line
+                self.last.setdefault(role, {})["state"] = "done"
+            else:
+                self.last[role] = m
             if m.get("role") == "operator" and "x_m" in m:
                 self.x_m[int(m["n"])] = float(m["x_m"])
 

@@ -59,6 +59,8 @@ def _inject_garbage(port: int, name: str, stop: threading.Event, sent: list) -> 
                 for payload in bad:
                     s.put(key, payload)
                     sent.append(payload)
+                for payload in bad[:3]:  # malformed at the channel's input: counted there, not relayed
+                    s.put(f"teleop/{name}/ms/tx", payload)
                 return
         except zenoh.ZError:
             time.sleep(0.2)
@@ -84,9 +86,20 @@ def test_constant_delay_reproduces_sim_exactly_and_survives_garbage(tmp_path):
     assert len(sent) == 4
     assert s["ms"]["rejected"] == 4, s["ms"]
     assert s["ms"]["rejected_reasons"]  # decoder rejects by reason (the slave sample is a wrong type)
+    assert s["ms"]["channel"]["rejected"] == 3
     for role in ("operator", "slave"):
         assert s["loops"][role]["ticks"] == s["steps"]
     assert "max |x_s - x_s(teleop sim)|" in s["_stdout"]
+
+
+def test_without_the_channel_operator_and_slave_talk_directly(tmp_path):
+    s = run(tmp_path, "--no-channel")
+    _counts_identity(s)
+    for d in ("ms", "sm"):
+        assert "channel" not in s[d]
+        assert s[d]["late"] == 0 and s[d]["lost"] == 0
+        assert s[d]["delay_s"]["max"] < 0.02  # only the real (loopback) network's delay
+    assert s["max_abs_diff_vs_sim_m"] <= 1e-6  # the playout still makes it exactly h
 
 
 def test_jitter_below_h_reproduces_sim_exactly(tmp_path):
