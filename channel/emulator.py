@@ -92,8 +92,8 @@ class Direction:
             while not self._stop:
                 if self.heap and self.heap[0][0] <= time.time():
                     t, _, payload, k, t_send_local = heapq.heappop(self.heap)
-                    self.pub.put(payload)
                     now = time.time()
+                    self.pub.put(payload)
                     self.errors.append(now - t)
                     self.applied_by_k.setdefault(k, now - t_send_local)  # delay actually applied
                     continue

@@ -338,7 +338,7 @@ class ClockTracker:
 
     def has_estimate(self) -> bool:
         with self.lock:
-            return self.est.n_exchanges > 0
+            return self.est.ready
 
     def offset(self) -> float:
         with self.lock:

@@ -5,6 +5,7 @@ Ctrl-C or at the end; summary.json, figure.png and one recording.rrd."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -181,6 +182,10 @@ def run(a: argparse.Namespace) -> int:
     summary = assemble(out, scen, rid, channel=not a.no_channel, wall_s=time.time() - t_wall0)
     print_table(summary)
     print(f"wrote {out}/summary.json, {out}/figure.png, {out}/recording.rrd")
+    if a.serve_web and not interrupted:
+        print("the web viewer keeps serving this run; Ctrl-C to stop", file=sys.stderr)
+        with contextlib.suppress(KeyboardInterrupt):
+            threading.Event().wait()
     return 130 if interrupted else 0
 
 

@@ -36,7 +36,8 @@ def _direction(rx: dict, sent_by_sender: int, d: int, steps_rx: int, channel: di
     }
     out["identity_ok"] = out["sent"] == out["released"] + out["late"] + out["lost"]
     if channel is not None:
-        out["channel"] = channel
+        # per-step maps stay in parts/channel.json; the summary keeps the counts
+        out["channel"] = {k: v for k, v in channel.items() if k != "applied_delay_by_k"}
     return out
 
 
