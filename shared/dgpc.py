@@ -162,13 +162,11 @@ class DGPCDesign:
             n2 = 2 * d
             self.est_phi = np.zeros((n2, 2))
             self.est_psi = np.zeros((n2, n2))  # columns: u register newest first, u(n-1) .. u(n-2d)
-            P = np.eye(2)
             powers = [np.eye(2)]
             for _ in range(n2):
                 powers.append(Ad @ powers[-1])
             for i in range(1, n2 + 1):
-                P = powers[i]
-                self.est_phi[i - 1] = ce @ P
+                self.est_phi[i - 1] = ce @ powers[i]
                 for cc in range(i):  # u(n-2d+cc) -> register index 2d-1-cc
                     self.est_psi[i - 1, n2 - 1 - cc] = ce @ (powers[i - 1 - cc] @ Bd)
 
