@@ -97,7 +97,10 @@ def test_operator_clock_shifted_offset_delays_and_reproduction(tmp_path, faketim
             ep = f"tcp/127.0.0.1:{port}"
             prefix = {}
         prefix["operator"] = prefix.get("operator", []) + faketime
-        s = run_roles(tmp_path, router_listen=ep, connect=ep, name="ft", prefix=prefix)
+        # libfaketime intercepts every clock read of every thread of the process; without Rerun's
+        # threads the instrumented operator keeps its deadlines on a loaded 2-core machine
+        s = run_roles(tmp_path, router_listen=ep, connect=ep, name="ft", prefix=prefix,
+                      extra={"operator": ["--no-rerun"]})
     finally:
         if ctx is not None:
             ctx.down()
@@ -113,24 +116,26 @@ def test_operator_clock_shifted_offset_delays_and_reproduction(tmp_path, faketim
     assert abs(back["offset"] + SHIFT) <= back["bound"]
     assert abs(s["_operator"]["clock_used"]["offset_operator_minus_slave"] - SHIFT) < 1e-3
     # reconstructed one-way delays against the delays the channel actually applied, sample by sample:
-    # what is left is transport from the channel to the receiver and the two offset estimates' errors
+    # what is left is the channel -> receiver transport and the two offset estimates' errors
     import numpy as np
 
     parts = s["_parts"]
     ch = json.loads((parts / "channel.json").read_text())["directions"]
-    for d, rx_role, col in (("ms", "slave", "ms_delay"), ("sm", "operator", "sm_delay")):
+    for d, rx_role, col, tr in (("ms", "slave", "ms_delay", est), ("sm", "operator", "sm_delay", back)):
         rec = np.load(parts / f"{rx_role}.npz")[col]
         dd = round(s[f"h_{d}_s"] / 0.05)
         applied = ch[d]["applied_delay_by_k"]
         diffs = np.array([rec[n] - applied[str(n - dd)] for n in range(dd + 1, len(rec))
                           if str(n - dd) in applied and np.isfinite(rec[n])])
-        q5, q50, q95 = np.percentile(diffs, [5, 50, 95])
-        print(f"  {d}: {len(diffs)} samples, reconstructed - applied: median {q50 * 1e3:+.3f} ms, "
-              f"p5 {q5 * 1e3:+.3f} ms, p95 {q95 * 1e3:+.3f} ms, min {diffs.min() * 1e3:+.3f} ms")
+        # the channel -> receiver hop (through the router) is real transport: at least about half the
+        # best clock round trip between the same processes, measured independently in this run
+        hop = tr["rtt_min"] / 2
+        q5, q50, q95 = np.percentile(diffs - hop, [5, 50, 95])
+        print(f"  {d}: {len(diffs)} samples, reconstructed - applied - hop ({hop * 1e3:.3f} ms): median "
+              f"{q50 * 1e3:+.3f} ms, p5 {q5 * 1e3:+.3f} ms, p95 {q95 * 1e3:+.3f} ms")
         assert len(diffs) > 100
-        # within 1 ms: transport is >= 0, so what falls below is the two offset estimates' error
         assert abs(q50) < 1e-3 and q5 > -1e-3, (d, q5, q50)
-        assert diffs.min() > -5e-3  # single outliers: a stamp taken late on a busy core
+        assert (diffs - hop).min() > -5e-3  # single outliers: a stamp taken late on a busy core
         assert q95 < 3e-3  # transport bursts on a loaded 2-core machine, not clock error
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from teleop.shared.orchestrate import free_port
 from teleop.shared.session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,12 +30,6 @@ DEPLOY = REPO / "deploy"
 NAME = "sec"
 N = 20  # puts per (sender, key)
 ROLES = ("operator", "channel", "slave", "viewer")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

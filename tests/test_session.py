@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -16,6 +15,7 @@ from pathlib import Path
 import msgpack
 import pytest
 from teleop.shared.clocksync import ClockEstimator
+from teleop.shared.orchestrate import free_port
 from teleop.shared.session import (
     ClockClient,
     SessionError,
@@ -30,12 +30,6 @@ from teleop.shared.session import (
 
 REPO = Path(__file__).resolve().parents[1]
 MAKE_CERTS = REPO / "deploy" / "certs" / "make-certs.sh"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
