@@ -54,7 +54,7 @@ def _run(node: Node) -> int:
     node.install_signals()
     Ts, N = scen.Ts, scen.steps
     d = playout_steps(args, scen.delay_sm, Ts)
-    fb = PlayoutWorker(node.session, keys.sm_rx, d * Ts)
+    fb = PlayoutWorker(node.session, keys.sm_rx, d * Ts, auth=node.auth)
     fb.expect = SlaveSample
     node.on_close(fb.close)
     pub = node.session.declare_publisher(keys.ms_tx, express=True)
@@ -103,8 +103,8 @@ def _run(node: Node) -> int:
         tr["x_m"][n], tr["v_m"][n] = master.X
         tr["F_h"][n], tr["F_e_felt"][n] = F[n], F_ef
         new = master.step(float(F[n]), F_ef)
-        pub.put(encode(MasterSample(seq=n + 1, k=n + 1, t_send=time.time(), x_m=float(new[0]),
-                                    v_m=float(new[1]), F_h=float(F[n]), F_e_felt=F_ef)))
+        pub.put(node.seal(encode(MasterSample(seq=n + 1, k=n + 1, t_send=time.time(), x_m=float(new[0]),
+                                              v_m=float(new[1]), F_h=float(F[n]), F_e_felt=F_ef))))
         ticker.done()
         tr["sm_delay"][n], tr["concealed"][n] = delay, concealed
         st = fb.buf

@@ -54,6 +54,17 @@ def _cmd_summarize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from .auth import keygen
+
+    try:
+        print(f"wrote {keygen(args.path)} (mode 0600): copy it to the operator and slave hosts only")
+    except FileExistsError:
+        print(f"teleop keygen: {args.path} exists; not overwriting a key", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _cmd_router(args: argparse.Namespace) -> int:
     from .session import SessionError, SessionOptions, run_router
 
@@ -110,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--recording-id", default=None)
     s.add_argument("--no-channel", action="store_true")
     s.set_defaults(func=_cmd_summarize)
+
+    s = sub.add_parser("keygen", help="a new sample-authentication key file (for --sample-key)")
+    s.add_argument("path", type=Path)
+    s.set_defaults(func=_cmd_keygen)
 
     s = sub.add_parser("bench", help="benchmarks: DGPC step, whole paper-1 run")
     s.add_argument("--repeat", type=int, default=20)

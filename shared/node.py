@@ -20,6 +20,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from .auth import SampleAuth
 from .clocksync import ClockEstimator
 from .playout import PlayoutBuffer
 from .protocol import Decoder, Keys
@@ -47,6 +48,9 @@ def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--lead", action="store_true",
                    help="start the run when the peers are ready (what `teleop run` does itself)")
     p.add_argument("--wait-start", type=float, default=60.0, help="seconds to wait for the start message")
+    p.add_argument("--sample-key", type=Path, default=None, metavar="FILE",
+                   help="HMAC key shared by operator and slave: seal sent samples, accept only sealed ones "
+                        "(`teleop keygen FILE`; the channel needs none)")
     SessionOptions.add_arguments(p)
 
 
@@ -74,6 +78,7 @@ class Node:
 
             self.scen = replace(self.scen, duration=args.duration)
         self.keys = Keys(args.name, direct=args.direct)
+        self.auth = SampleAuth.from_file(args.sample_key) if getattr(args, "sample_key", None) else None
         self.out: Path | None = args.out
         self.stop = threading.Event()
         self.session = open_session(SessionOptions.from_args(args), role)
@@ -145,6 +150,9 @@ class Node:
         self.rec = open_recording(rid, save=save, connect=self.args.rerun_connect, role=self.role,
                                   send_blueprint=self.role == "operator")
         self.tlog = TraceLogger(self.rec, self.scen.Ts, batch=20)
+
+    def seal(self, payload: bytes) -> bytes:
+        return self.auth.seal(payload) if self.auth is not None else payload
 
     def log(self, step: int, values: dict[str, float]) -> None:
         if self.tlog is not None:
@@ -227,9 +235,9 @@ class PlayoutWorker:
     at its release instant from a thread of its own, so release error is timer jitter only."""
 
     def __init__(self, session: Any, key: str, h: float, clock: Callable[[], float] = time.time,
-                 guard: float = GUARD_S):
+                 guard: float = GUARD_S, auth: SampleAuth | None = None):
         self.buf: PlayoutBuffer = PlayoutBuffer(h, guard)
-        self.decoder = Decoder()
+        self.decoder = Decoder(auth)
         self.clock = clock
         self.cv = threading.Condition()
         self.wrong_type = 0

@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--playout-h", type=float, default=None, help="playout delay h at both ends (s)")
     p.add_argument("--no-channel", action="store_true", help="operator and slave talk directly")
+    p.add_argument("--sample-key", type=Path, default=None, metavar="FILE",
+                   help="authenticate samples end to end (HMAC key for operator and slave)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--viewer", action="store_true", help="spawn the native Rerun viewer, live")
     g.add_argument("--serve-web", action="store_true", help="serve the browser viewer and print its URL")
@@ -101,6 +103,8 @@ def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts
         cmd += ["--playout-h", str(a.playout_h)]
     if a.no_channel:
         cmd += ["--direct"]
+    if a.sample_key is not None and role != "channel":
+        cmd += ["--sample-key", str(a.sample_key)]
     if role == "channel":
         cmd += ["--seed", str(a.seed)]
         if a.channel_config is not None:

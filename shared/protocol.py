@@ -13,6 +13,8 @@ from typing import Any, ClassVar
 
 import msgpack
 
+from .auth import AuthError, SampleAuth, peek
+
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 4096
 
@@ -275,9 +277,13 @@ def decode(payload: bytes | bytearray | memoryview) -> Sample:
 
 
 class Decoder:
-    """Counting wrapper around decode() for the processes: never raises, returns None on reject."""
+    """Counting wrapper around decode() for the processes: never raises, returns None on reject.
 
-    def __init__(self) -> None:
+    With `auth` (shared/auth.py) only sealed samples with a valid tag are accepted (rejects:
+    `unsigned`, `bad_mac`); without it a sealed sample is read without checking (the channel)."""
+
+    def __init__(self, auth: SampleAuth | None = None) -> None:
+        self.auth = auth
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.last_error: DecodeError | None = None
@@ -289,6 +295,13 @@ class Decoder:
         try:
             if not isinstance(payload, (bytes, bytearray, memoryview)):
                 raise DecodeError(NOT_MSGPACK, f"payload is {type(payload).__name__}, not bytes")
+            if self.auth is not None:
+                try:
+                    payload = self.auth.open(payload)
+                except AuthError as e:
+                    raise DecodeError(e.reason, str(e)) from None
+            else:
+                payload = peek(payload)
             sample = decode(payload)
         except DecodeError as e:
             self.rejected[e.reason] += 1

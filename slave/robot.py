@@ -42,7 +42,7 @@ def _run(node: Node) -> int:
     Ts, N = scen.Ts, scen.steps
     d = playout_steps(args, scen.delay_ms, Ts)
     d_sm = scen.samples(scen.delay_sm)
-    ms_in = PlayoutWorker(node.session, keys.ms_rx, d * Ts)
+    ms_in = PlayoutWorker(node.session, keys.ms_rx, d * Ts, auth=node.auth)
     ms_in.expect = MasterSample
     node.on_close(ms_in.close)
     pub = node.session.declare_publisher(keys.sm_tx, express=True)
@@ -99,8 +99,8 @@ def _run(node: Node) -> int:
         tr["x_s"][n], tr["v_s"][n] = plant.X
         out = ctrl.control(ms, plant.X, F_e, None)
         new = plant.step(out.u_s)
-        pub.put(encode(SlaveSample(seq=n + 1, k=n + 1, t_send=time.time(), x_s=float(new[0]),
-                                   v_s=float(new[1]), F_e=float(new[2]), u_s=float(out.u_s))))
+        pub.put(node.seal(encode(SlaveSample(seq=n + 1, k=n + 1, t_send=time.time(), x_s=float(new[0]),
+                                             v_s=float(new[1]), F_e=float(new[2]), u_s=float(out.u_s)))))
         ticker.done()
         tr["F_e"][n], tr["u_s"][n], tr["w"][n], tr["dw"][n], tr["e"][n] = F_e, out.u_s, out.w, out.dw, out.e
         tr["x_m_pred"][n], tr["ms_delay"][n], tr["concealed"][n], tr["x_m_rx"][n] = (

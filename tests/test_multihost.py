@@ -170,6 +170,12 @@ def _rogue(certs: Path, ep: str, role: str, name: str, stop: threading.Event, ta
 
 
 def test_mtls_acl_rogue_certificates_get_nothing_to_the_slave(tmp_path, certs):
+    """viewer and slave certificates are stopped by the router's access control; a channel
+    certificate may put on */rx, so its forgeries reach the slave, which refuses them because they
+    carry no valid tag of the operator's and slave's sample key."""
+    from teleop.shared.auth import keygen
+
+    key = keygen(tmp_path / "sample.key")
     port = free_port()
     ep = f"tls/127.0.0.1:{port}"
     name = "sec"
@@ -177,7 +183,7 @@ def test_mtls_acl_rogue_certificates_get_nothing_to_the_slave(tmp_path, certs):
     stop = threading.Event()
     tally: dict = {}
     rogues = [threading.Thread(target=_rogue, args=(certs, ep, role, name, stop, tally), daemon=True)
-              for role in ("viewer", "slave")]
+              for role in ("viewer", "slave", "channel")]
     router_extra = ["--zenoh-config", str(DEPLOY / "zenoh" / "mtls" / "router.json5"), "--tls-ca",
                     str(certs / "ca.pem"), "--tls-cert", str(certs / "router.pem"), "--tls-key",
                     str(certs / "router-key.pem")]
@@ -195,8 +201,10 @@ def test_mtls_acl_rogue_certificates_get_nothing_to_the_slave(tmp_path, certs):
     threading.Thread(target=start_rogues, daemon=True).start()
     try:
         s = run_roles(tmp_path, router_listen=ep, connect=ep, name=name,
-                      extra={"router": router_extra, "operator": _tls(certs, "operator"),
-                             "channel": _tls(certs, "channel"), "slave": _tls(certs, "slave")})
+                      extra={"router": router_extra,
+                             "operator": _tls(certs, "operator") + ["--sample-key", str(key)],
+                             "channel": _tls(certs, "channel"),
+                             "slave": _tls(certs, "slave") + ["--sample-key", str(key)]})
     finally:
         stop.set()
         for t in rogues:
@@ -204,12 +212,17 @@ def test_mtls_acl_rogue_certificates_get_nothing_to_the_slave(tmp_path, certs):
     r = nocert[0]
     print(f"\nrogue puts: {tally}; slave master_in: pushed {s['_slave']['master_in']['pushed']}, "
           f"accepted {s['_slave']['master_in']['accepted']}, duplicates {s['ms']['duplicates']}, "
-          f"rejected {s['ms']['rejected']}; the no-certificate client said: {r.stderr.strip()}")
+          f"rejected {s['ms']['rejected']} {s['ms']['rejected_reasons']}; "
+          f"the no-certificate client said: {r.stderr.strip()}")
     assert r.returncode == 3
     assert "certificate" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert tally.get("viewer", 0) > 50 and tally.get("slave", 0) > 50
+    assert tally.get("viewer", 0) > 50 and tally.get("slave", 0) > 50 and tally.get("channel", 0) > 50
     mi = s["_slave"]["master_in"]
-    # every sample the slave saw came from the operator through the channel: one per step, no forgery
+    # every sample the slave buffered came from the operator through the channel: one per step
     assert mi["pushed"] == mi["accepted"] <= s["steps"]
-    assert s["ms"]["duplicates"] == 0 and s["ms"]["rejected"] == 0
+    assert s["ms"]["duplicates"] == 0
+    # the channel certificate's forgeries on ms/rx arrive and are refused (half of its puts: those on
+    # ms/tx the router drops); all that were put while the slave listened
+    assert s["ms"]["rejected_reasons"] == {"unsigned": s["ms"]["rejected"]}
+    assert tally["channel"] // 4 < s["ms"]["rejected"] <= tally["channel"] // 2
     _check_reproduces(s)
