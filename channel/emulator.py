@@ -7,14 +7,13 @@ import argparse
 import heapq
 import resource
 import sys
-import threading
 import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from teleop.shared.impairments import Impairment, ImpairmentConfig
-from teleop.shared.node import ClockTracker, Node, add_common_args, run_role
+from teleop.shared.node import ClockTracker, Node, SubscribedWorker, add_common_args, run_role
 from teleop.shared.protocol import Decoder
 
 
@@ -48,7 +47,7 @@ def load_config(path: Path | None, delay_ms: float, delay_sm: float) -> dict[str
     return out
 
 
-class Direction:
+class Direction(SubscribedWorker):
     """One direction: subscribe to tx, impair, schedule, put on rx."""
 
     def __init__(self, node: Node, name: str, src: str, dst: str, cfg: ImpairmentConfig, seed: int,
@@ -58,17 +57,13 @@ class Direction:
         self.decoder = Decoder()
         self.heap: list[tuple[float, int, bytes, int, float]] = []
         self.applied_by_k: dict[int, float] = {}
-        self.cv = threading.Condition()
         self._n = 0
-        self._stop = False
         self.errors: list[float] = []  # forward time - scheduled time
         self.dropped_k: list[int] = []
         self.duplicated_k: list[int] = []
         self.tracker = ClockTracker(node.session, node.keys.clock(sender))
         self.pub = node.session.declare_publisher(dst, express=True)
-        self.sub = node.session.declare_subscriber(src, self._on_sample)
-        self.thread = threading.Thread(target=self._run, name=f"channel:{name}", daemon=True)
-        self.thread.start()
+        self._start(node.session, src, f"channel:{name}")
 
     def _on_sample(self, sample: Any) -> None:
         t_arr = time.time()
@@ -122,11 +117,7 @@ class Direction:
         return s
 
     def close(self) -> None:
-        self.sub.undeclare()
-        with self.cv:
-            self._stop = True
-            self.cv.notify()
-        self.thread.join(2.0)
+        super().close()
         self.tracker.close()
 
 

@@ -230,7 +230,32 @@ def _jsonable(o: Any) -> Any:
     raise TypeError(type(o))
 
 
-class PlayoutWorker:
+class SubscribedWorker:
+    """A subscriber feeding a thread of its own through a condition variable (`_on_sample` and
+    `_run` are the subclass's); `close()` undeclares and stops both."""
+
+    def _start(self, session: Any, key: str, name: str) -> None:
+        self.cv = threading.Condition()
+        self._stop = False
+        self.sub = session.declare_subscriber(key, self._on_sample)
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.thread.start()
+
+    def _on_sample(self, sample: Any) -> None:
+        raise NotImplementedError
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        with self.cv:
+            self._stop = True
+            self.cv.notify()
+        self.thread.join(2.0)
+
+
+class PlayoutWorker(SubscribedWorker):
     """Subscribes to a sample stream, decodes (counting rejects), buffers, and releases each sample
     at its release instant from a thread of its own, so release error is timer jitter only."""
 
@@ -239,14 +264,10 @@ class PlayoutWorker:
         self.buf: PlayoutBuffer = PlayoutBuffer(h, guard)
         self.decoder = Decoder(auth)
         self.clock = clock
-        self.cv = threading.Condition()
         self.wrong_type = 0
-        self._stop = False
         self.expect: type | None = None
         self.delay_by_k: dict[int, float] = {}  # reconstructed one-way delay of each step's sample
-        self.sub = session.declare_subscriber(key, self._on_sample)
-        self.thread = threading.Thread(target=self._run, name=f"playout:{key}", daemon=True)
-        self.thread.start()
+        self._start(session, key, f"playout:{key}")
 
     def _on_sample(self, sample: Any) -> None:
         t_arr = self.clock()
@@ -298,13 +319,6 @@ class PlayoutWorker:
         s["rejected_reasons"] = dict(self.decoder.rejected)
         s["wrong_type"] = self.wrong_type
         return s
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        with self.cv:
-            self._stop = True
-            self.cv.notify()
-        self.thread.join(2.0)
 
 
 class ClockTracker:
