@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import shutil
 import signal
@@ -253,4 +252,4 @@ def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float = 10.0) -> None
             p.wait()
 
 
-__all__ = ["add_arguments", "free_port", "json", "run"]
+__all__ = ["add_arguments", "free_port", "run"]
