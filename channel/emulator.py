@@ -183,6 +183,9 @@ def _run(node: Node) -> int:
     # the end and the outage windows follow from the epoch, so a channel started after it (restarted,
     # or by hand) rejoins the running session: the leader republishes the start every 0.5 s
     end = epoch_local + steps * scen.Ts + max_delay + 0.5
+    sender = {"ms": "operator", "sm": "slave"}
+    node.journal_start(", ".join(f"{k}: delay {c.delay_s * 1e3:g} ms, clock offset {dirs[k].tracker.offset() * 1e3:+.2f} ms "
+                                 f"to the {sender[k]}" for k, c in cfg.items()))
     node.open_telemetry()  # before the joined_late event, which it carries
     late_s = time.time() - epoch_local
     if late_s > 0.1:
@@ -215,4 +218,11 @@ def _run(node: Node) -> int:
         node.checkpoint(max(n, 0), result)
     node.write_result(result())
     node.publish_status(state="done")
+    said = []
+    for k, d in dirs.items():
+        with d.cv:
+            s = d.imp.stats()
+        said.append(f"{k}: received {s['received']}, forwarded {s['forwarded']}, dropped "
+                    f"{s['dropped_loss'] + s['dropped_outage']}, duplicated {s['duplicated']}")
+    node.journal_end("; ".join(said))
     return 0

@@ -95,6 +95,9 @@ def _run(node: Node) -> int:
     fb.bind(node.opener("sm"))  # sealed runs: the slave's samples of this run only
     tracker.sync(4)
     tracker.start()
+    snap = tracker.snapshot()
+    node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the operator, clock offset "
+                       f"slave - operator {snap['offset'] * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
     master = MasterStation(scen.plant, Ts)
     side = OperatorSide(scen.model, Ts, scen.supervisor)  # conceal, then fade the felt force, as in teleop sim
     F = scen.force(np.arange(N) * Ts)
@@ -178,4 +181,9 @@ def _run(node: Node) -> int:
         node.checkpoint(n_done, result, traces)  # a kill -9 loses at most the last second
     node.publish_status(state="done", n=n_done)
     node.write_result(result(), traces())
+    st = fb.buf
+    felt = tr["F_e_felt"][:n_done]
+    node.journal_end(f"{n_done} of {N} steps, {n_done} master samples sent; slave samples played out "
+                     f"{st.taken_ok}, late {st.late}, lost {st.lost}, concealed {side.sup.concealed}; max |F_e felt| "
+                     f"{float(np.max(np.abs(felt))) if n_done else 0.0:.2f} N; missed deadlines {ticker.stats.missed}")
     return 0 if n_done == N else 130

@@ -79,9 +79,47 @@ def _cmd_summarize(args: argparse.Namespace) -> int:
     from .frontdoor import scenario_for
     from .summary import assemble, print_table
 
-    scen, _ = scenario_for(args.scenario, args.duration, args.force_csv)  # the run's force: the reference sim's
-    s = assemble(args.out, scen, args.recording_id or "teleop-default", channel=not args.no_channel)
+    parts = args.out / "parts"
+    if args.session is not None:
+        code = _collect(args, parts)
+        if code:
+            return code
+    elif args.run is not None:
+        print("teleop summarize: --run needs --session NAME (results over Zenoh)", file=sys.stderr)
+        return 2
+    run: dict = {}
+    for role in ("slave", "operator"):  # what the run itself said, for what was not given here
+        with contextlib.suppress(OSError, ValueError):
+            run = json.loads((parts / f"{role}.json").read_text())
+            break
+    scenario = args.scenario or run.get("scenario") or "paper-1"
+    duration = args.duration if args.duration is not None else run.get("duration_s")
+    scen, _ = scenario_for(scenario, duration, args.force_csv)  # the run's force: the reference sim's
+    rid = args.recording_id or run.get("run_id") or "teleop-default"  # one recording id per run: the run's
+    s = assemble(args.out, scen, rid, channel=not args.no_channel, self_cpu_label="summarize")
     print_table(s)
+    return 0
+
+
+def _collect(args: argparse.Namespace, parts: Path) -> int:
+    """--session NAME: fetch the run's results from the live processes into parts/."""
+    from .results import CollectError, collect
+    from .session import SessionError, SessionOptions, open_session
+
+    try:
+        session = open_session(SessionOptions.from_args(args), "summarize")
+    except SessionError as e:
+        print(f"teleop {e}", file=sys.stderr)
+        return 3
+    try:
+        expect = ("operator", "slave") + (() if args.no_channel else ("channel",))
+        rid, stems = collect(session, args.session, parts, args.run, args.timeout, expect=expect)
+    except CollectError as e:
+        print(f"teleop summarize: {e}", file=sys.stderr)
+        return 4
+    finally:
+        session.close()
+    print(f"teleop summarize: run {rid} of session {args.session!r}: {', '.join(stems)} -> {parts}", file=sys.stderr)
     return 0
 
 
@@ -169,13 +207,23 @@ def build_parser() -> argparse.ArgumentParser:
     SessionOptions.add_arguments(s)
     s.set_defaults(func=_cmd_router)
 
-    s = sub.add_parser("summarize", help="summary.json, figure and recording from the processes' result files")
-    s.add_argument("--out", type=Path, required=True, help="folder whose parts/ the processes wrote (--out DIR/parts)")
-    s.add_argument("--scenario", default="paper-1")
-    s.add_argument("--duration", type=seconds, default=None)
+    s = sub.add_parser("summarize", help="summary.json, figure and recording from the processes' results "
+                                         "(files in DIR/parts, or fetched over Zenoh with --session)")
+    s.add_argument("--out", type=Path, required=True,
+                   help="folder of the summary; its parts/ holds the processes' results (copied there, or "
+                        "fetched into it with --session)")
+    s.add_argument("--session", default=None, metavar="NAME",
+                   help="fetch the results from the live processes of session NAME over Zenoh (they serve "
+                        "them with --serve-results S or --repeat); needs --connect ENDPOINT etc.")
+    s.add_argument("--run", default=None, metavar="RUN_ID",
+                   help="with --session: this run (default: the newest that the operator and slave both hold)")
+    s.add_argument("--timeout", type=seconds, default=10.0, help="with --session: seconds to wait for replies")
+    s.add_argument("--scenario", default=None, help="default: the one the run's processes name, else paper-1")
+    s.add_argument("--duration", type=seconds, default=None, help="default: the run's")
     s.add_argument("--force-csv", type=Path, default=None, help="the CSV force the run used (--force-csv)")
     s.add_argument("--recording-id", default=None)
     s.add_argument("--no-channel", action="store_true")
+    SessionOptions.add_arguments(s)  # --session: how to reach the router (the viewer's certificate will do)
     s.set_defaults(func=_cmd_summarize)
 
     def numbers(kind: type):
@@ -249,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` dumps every thread's stack
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]  # --repeat re-runs the command
     if extra:  # the subcommand's usage, not the top-level one: `teleop run --durration 5`
         _subparser(parser, args.cmd).error(f"unrecognized arguments: {' '.join(extra)}")
     try:

@@ -326,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
         if why is None:
             sinks.append(rr.GrpcSink(args.rerun_connect))
         else:
-            print(f"teleop monitor: cannot reach --connect {args.rerun_connect}: {why}; going on without it"
+            print(f"teleop monitor: cannot reach --rerun-connect {args.rerun_connect}: {why}; going on without it"
                   + (f", still saving {args.save}" if args.save else ""), file=sys.stderr, flush=True)
     if not sinks:
         path = out / f"{rid}.rrd"

@@ -30,6 +30,7 @@ from .frontdoor import seconds
 from .liveness import Liveness
 from .playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
 from .protocol import Decoder, Keys
+from .results import ResultsServer, open_run_folder, run_id
 from .rt import WallWatch, add_rt_args, realtime_from_args, wall_minus_monotonic
 from .rt import sleep as rt_sleep
 from .scenario import Scenario, load
@@ -43,7 +44,18 @@ def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--scenario", default="paper-1", help="built-in name or TOML file")
     p.add_argument("--name", default="default", help="session/robot name in the key expressions")
     p.add_argument("--duration", type=seconds, default=None, help="seconds (default: the scenario's)")
-    p.add_argument("--out", type=Path, default=None, help="folder for this process's results")
+    p.add_argument("--out", type=Path, default=None, help="folder for this run's results (this folder itself)")
+    p.add_argument("--runs-dir", type=Path, default=None, metavar="DIR",
+                   help="results of each run in DIR/<run-id>/ (never overwritten; DIR/latest: the newest), "
+                        "served over Zenoh on teleop/<name>/results/<role>")
+    p.add_argument("--serve-results", type=seconds, default=0.0, metavar="S",
+                   help="after the run, stay up S seconds serving its results over Zenoh (for `teleop "
+                        "summarize --session NAME --connect ...`); SIGTERM ends the wait")
+    if role in ("channel", "slave"):
+        p.add_argument("--repeat", action="store_true",
+                       help="a service: run session after session (a fresh process each, waiting for the "
+                            "next start without limit), serving the results in --runs-dir meanwhile")
+    p.add_argument("--skip-run", action="append", default=[], metavar="RUN_ID", help=argparse.SUPPRESS)
     p.add_argument("--instance", type=int, default=1, metavar="N",
                    help="N > 1: a restarted process; its results are ROLE-N.json/.npz (default 1: ROLE.*)")
     if role == "operator":
@@ -98,6 +110,9 @@ class Start:
 # a start whose epoch is further than this from the receiver's clock (beyond the run's own length
 # in the past) is refused: a replayed start of an old run
 START_SKEW_S = 60.0
+# the operator and the slave never join a run this long under way (the leader republishes its start
+# every 0.5 s): their loops would run the missed steps at once. A restarted channel may (it rejoins).
+UNDER_WAY_S = 1.0
 TX_DIRECTION = {"operator": "ms", "slave": "sm"}
 
 
@@ -119,17 +134,37 @@ class Node:
         self.ctl_rejected: dict[str, int] = {}
         self._nonce = secrets.token_bytes(NONCE_LEN)  # used when this process leads the start
         self.out: Path | None = args.out
+        self.runs_dir: Path | None = getattr(args, "runs_dir", None)
+        if self.out is not None and self.runs_dir is not None:
+            raise ValueError("give --out DIR (this run's folder) or --runs-dir DIR (a folder per run), not both")
+        self.run_id: str | None = None
         self.stop = threading.Event()
+        self.signalled = threading.Event()  # a stop signal (not the leader's stop message)
+        self.status_unreadable = 0  # status messages the leader could not read while waiting for readiness
+        # the start's epoch in this host's clock (the slave sets one that uses its offset estimate)
+        self.local_epoch: Callable[[float, str], float] = lambda epoch, leader: epoch
+        self.telem: TelemetryPublisher | None = None
+        self._ckpt: _CheckpointWriter | None = None
         self.session = open_session(SessionOptions.from_args(args), role,
                                     on_wait=lambda m: print(f"teleop {role}: {m}", file=sys.stderr, flush=True))
         self._closers: list[Callable[[], Any]] = []
+        try:
+            self._setup(role, args)
+        except BaseException:
+            self.close()  # the session and whatever was declared on it: nothing leaks on a refusal
+            raise
+
+    def _setup(self, role: str, args: argparse.Namespace) -> None:
         self._clock_q = serve_clock(self.session, self.keys.clock(role))
         self._status_pub = self.session.declare_publisher(self.keys.status(role))
         self._start: Start | None = None
         self._start_ev = threading.Event()
         self._ctl_sub = self.session.declare_subscriber(ctl_key(self.keys), self._on_ctl)
-        self.telem: TelemetryPublisher | None = None
         self._final: dict = {}
+        self._announce_done: threading.Event | None = None
+        self.results = ResultsServer(self.keys.prefix, role, roots=[self.runs_dir] if self.runs_dir else [])
+        self.results.declare(self.session)
+        self.on_close(self.results.close)
         if getattr(args, "force_csv", None) is not None:
             from dataclasses import replace
 
@@ -163,6 +198,8 @@ class Node:
         def watch() -> None:
             while data := os.read(r, 64):
                 names = [signal.Signals(b).name for b in data if b in _STOP_SIGNALS]
+                if names:
+                    self.signalled.set()
                 if names and not self.stop.is_set():
                     self.stop.set()
                     self.event("signal", f"stopped by {names[0]}")
@@ -198,7 +235,12 @@ class Node:
             now = time.time()
             if not (-START_SKEW_S - steps * self.scen.Ts < epoch - now < START_SKEW_S):
                 return "stale_start"
-            self._start = Start(epoch, steps, str(msg.get("leader", "")), nonce, sealed)
+            leader = str(msg.get("leader", ""))
+            if run_id(epoch, nonce) in (getattr(self.args, "skip_run", None) or []):
+                return "skipped_run"  # --repeat: the run a crashed predecessor was in
+            if self.role != "channel" and leader != self.role and self.local_epoch(epoch, leader) < now - UNDER_WAY_S:
+                return "under_way"
+            self._start = Start(epoch, steps, leader, nonce, sealed)
             self._tx_seal = (self.auth.bind(self.keys.name, nonce, TX_DIRECTION[self.role])
                              if self.auth is not None and self.role in TX_DIRECTION else None)
             self._start_ev.set()
@@ -235,10 +277,12 @@ class Node:
         sub = None
         if self.args.lead:
             def on_status(s: Any) -> None:
-                with contextlib.suppress(Exception):
+                try:
                     m = msgpack.unpackb(s.payload.to_bytes())
                     if m.get("state") == "ready":
                         ready.add(m.get("role"))
+                except Exception:  # noqa: BLE001 - a bad status never ends the wait; counted
+                    self.status_unreadable += 1
             sub = self.session.declare_subscriber(f"{self.keys.prefix}/status/*", on_status)
         try:
             while not self.stop.is_set() and time.time() < deadline:
@@ -252,11 +296,52 @@ class Node:
                 if self._start_ev.wait(0.2):
                     if self.args.lead and self._start is not None and self._start.leader == self.role:
                         self.announce_start(self._start)
+                    self._started(self._start)
                     return self._start
             return None
         finally:
             if sub is not None:
                 sub.undeclare()
+
+    def _started(self, st: Start | None) -> None:
+        """The run's id, and its folder: DIR/<run-id>/ under --runs-dir (a stem of our own in it), or
+        --out served under the run's id."""
+        if st is None:
+            return
+        self.run_id = run_id(st.epoch, st.nonce)
+        if self.runs_dir is not None:
+            self.out, self.stem = open_run_folder(self.runs_dir, self.run_id, self.role)
+        elif self.out is not None:
+            self.results.add_run(self.run_id, self.out)
+
+    def endpoint(self) -> str:
+        """Where this process joined the Zenoh network, for the journal line."""
+        a = self.args
+        eps = list(getattr(a, "connect", None) or [])
+        if eps:
+            return ", ".join(eps)
+        return f"the endpoints of {a.zenoh_config}" if getattr(a, "zenoh_config", None) else "peer discovery"
+
+    def journal_start(self, what: str) -> None:
+        """One line when the run starts: role, run id, session, endpoint, then the role's own facts."""
+        sealed = "" if self.role == "channel" else "; sealed" if self.auth is not None else "; UNSEALED (--insecure)"
+        print(f"teleop {self.role}: run {self.run_id} of session {self.keys.name!r} via {self.endpoint()}: "
+              f"{what}{sealed}", file=sys.stderr, flush=True)
+
+    def journal_end(self, what: str) -> None:
+        """One line when the run ends: the role's counts and figure, and where the results are."""
+        where = f"; results in {self.out}" if self.out is not None else ""
+        print(f"teleop {self.role}: run {self.run_id} ended: {what}{where}", file=sys.stderr, flush=True)
+
+    def serve_results(self) -> None:
+        """--serve-results S: stay up S seconds (a signal ends it) so `teleop summarize --session`
+        can fetch this run's results over Zenoh."""
+        s = float(getattr(self.args, "serve_results", 0.0) or 0.0)
+        if s <= 0 or self.out is None or self.signalled.is_set():
+            return
+        print(f"teleop {self.role}: serving the results of run {self.run_id} on "
+              f"{self.keys.prefix}/results/{self.role} for {s:g} s", file=sys.stderr, flush=True)
+        self.signalled.wait(s)
 
     def open_telemetry(self) -> None:
         """The telemetry publisher (shared/telemetry.py): one message about every 50 ms whatever Ts."""
@@ -278,11 +363,17 @@ class Node:
             self.telem.add(step, values)
 
     def write_result(self, result: dict, traces: dict[str, np.ndarray] | None = None) -> None:
-        """The final ROLE.json (and ROLE.npz), replacing the last checkpoint atomically."""
-        if self.out is None:
+        """The final ROLE.json (and ROLE.npz), replacing the last checkpoint atomically. The run has
+        ended: a leader stops republishing its start."""
+        if self._announce_done is not None:
+            self._announce_done.set()
+        if self.out is None or self._ckpt is None:
             return
         doc = dict(result)
         doc.setdefault("partial", False)
+        doc.setdefault("run_id", self.run_id)
+        doc.setdefault("scenario", str(self.args.scenario))  # what `teleop summarize` defaults to
+        doc.setdefault("duration_s", self.scen.duration)
         self._final = {k: doc.get(k) for k in ("steps", "partial", "cpu_s", "timing") if k in doc}
         self._ckpt.final(doc, traces)  # after any checkpoint in flight; none is written after it
 
@@ -364,13 +455,15 @@ class Node:
                     return
 
         threading.Thread(target=loop, name="start-announcer", daemon=True).start()
+        self._announce_done = done  # write_result ends it: a finished run is not announced any more
         self.on_close(done.set)
 
     def close(self) -> None:
         for fn in reversed(self._closers):
             with contextlib.suppress(Exception):  # closing must go on
                 fn()
-        self._ckpt.close()
+        if self._ckpt is not None:
+            self._ckpt.close()
         if self.telem is not None:
             with contextlib.suppress(Exception):
                 self.telem.close(final=self._final)  # done=True: the monitor knows this role ended
@@ -437,6 +530,10 @@ class _CheckpointWriter:
 def run_role(role: str, args: argparse.Namespace, body: Callable[[Node], int]) -> int:
     """Open the role's node, run body, always close: one-line errors and distinct exit codes
     (2: bad configuration, 3: no session)."""
+    if getattr(args, "repeat", False):
+        from .repeat import run_repeated
+
+        return run_repeated(role, args)
     try:
         node = Node(role, args)
     except SessionError as e:
@@ -446,7 +543,9 @@ def run_role(role: str, args: argparse.Namespace, body: Callable[[Node], int]) -
         print(f"teleop {role}: {e}", file=sys.stderr)
         return 2
     try:
-        return body(node)
+        rc = body(node)
+        node.serve_results()
+        return rc
     except ValueError as e:
         print(f"teleop {role}: {e}", file=sys.stderr)
         return 2

@@ -65,6 +65,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class _OldRerunConnect(argparse.Action):
+    """`teleop run --connect URL`, the old spelling of --rerun-connect: --connect is a Zenoh endpoint
+    everywhere else (operator, channel, slave, monitor, summarize), so one name means one thing."""
+
+    def __call__(self, parser: argparse.ArgumentParser, ns: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        warn("run", [("--connect URL is the old name of --rerun-connect URL (the Rerun viewer); --connect "
+                      "means a Zenoh endpoint everywhere else. It still works; use --rerun-connect")])
+        setattr(ns, self.dest, values)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-1", help="built-in name or TOML file")
     p.add_argument("--duration", type=seconds, default=None, help="seconds (default: the scenario's)")
@@ -92,9 +103,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--viewer", action="store_true", help="spawn the native Rerun viewer, live")
     g.add_argument("--serve-web", action="store_true", help="serve the browser viewer and print its URL")
-    g.add_argument("--connect", dest="rerun_url", default=None, metavar="URL",
-                   help="stream to a Rerun viewer that runs elsewhere (rerun+http://HOST:PORT/proxy); "
-                        "unreachable: reported within 5 s, the run goes on headless")
+    g.add_argument("--rerun-connect", dest="rerun_url", default=None, metavar="URL",
+                   help="stream to a Rerun viewer that runs elsewhere (rerun+http://HOST:PORT/proxy; plain "
+                        "gRPC, outside mutual TLS: an explicit opt-in, docs/rerun.md); unreachable: reported "
+                        "within 2 s, the run goes on headless")
+    g.add_argument("--connect", dest="rerun_url", action=_OldRerunConnect, default=None, metavar="URL",
+                   help=argparse.SUPPRESS)
     p.add_argument("--bind", default="127.0.0.1",
                    help="address the web viewer and its gRPC server listen on (default 127.0.0.1; see "
                         "docs/rerun.md for viewing from another machine)")
@@ -205,7 +219,7 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
         raise ValueError("--viewer needs a display (DISPLAY is not set): use --serve-web, "
                          "--connect URL, or open the saved recording.rrd with `rerun` later")
     if a.rerun_url and not a.rerun_url.startswith(("rerun+http://", "rerun+https://", "rerun://")):
-        raise ValueError(f"--connect {a.rerun_url!r}: a Rerun gRPC URL looks like rerun+http://HOST:9876/proxy")
+        raise ValueError(f"--rerun-connect {a.rerun_url!r}: a Rerun gRPC URL looks like rerun+http://HOST:9876/proxy")
     return scen, notes
 
 
@@ -377,7 +391,7 @@ class _Run:
             why = probe_url(a.rerun_url, 2.0)
             if why is None:
                 return a.rerun_url
-            self.say(f"cannot reach --connect {a.rerun_url}: {why}; the run goes on headless and still writes "
+            self.say(f"cannot reach --rerun-connect {a.rerun_url}: {why}; the run goes on headless and still writes "
                      f"{self.out}/recording.rrd")
             self.event("viewer_unreachable", f"{a.rerun_url}: {why}")
             return None

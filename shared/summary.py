@@ -77,7 +77,7 @@ def _same_faults(ref: Scenario, chs: list[dict]) -> object:
 
 
 def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: float | None = None,
-             run_info: dict | None = None) -> dict:
+             run_info: dict | None = None, self_cpu_label: str = "orchestrator_and_router") -> dict:
     """summary.json, figure.png and recording.rrd from parts/. Works on what a crash left: a missing
     or checkpointed (partial) json, a missing npz, traces of different lengths; what could not be
     used is listed under "missing" and the summary is then marked "partial": true. The channel's
@@ -144,7 +144,8 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     u_s = tsl["u_s"] if tsl is not None and "u_s" in tsl else None
     felt = top["F_e_felt"] if top is not None and "F_e_felt" in top else None
     summary = {
-        "scenario": scen.name, "recording_id": rid, "steps": N, "Ts_s": Ts,
+        "scenario": scen.name, "run_id": get(sl, "run_id") or get(op, "run_id"), "recording_id": rid, "steps": N,
+        "Ts_s": Ts,
         "partial": bool(missing or partial_parts or short), "missing": missing, "partial_parts": partial_parts,
         "short": short,
         "h_ms_s": d_ms * Ts, "h_sm_s": d_sm * Ts,
@@ -165,7 +166,7 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
         "loops": {"operator": get(op, "timing"), "slave": get(sl, "timing")},
         "clock": {"slave_to_operator": get(sl, "clock"), "operator_to_slave": get(op, "clock")},
         "cpu_s": {"operator": get(op, "cpu_s"), "slave": get(sl, "cpu_s"), "channel": ch["cpu_s"] if ch else None,
-                  "orchestrator_and_router": _self_cpu()},
+                  self_cpu_label: _self_cpu()},  # `teleop run`'s own process, or `teleop summarize`'s
         "checkpoints": {r: get(doc, "checkpoints") for r, doc in (("operator", op), ("slave", sl))},
         # what --realtime got in each process ({"requested": False} without it; None: not recorded)
         "realtime": {"operator": get(op, "realtime"), "slave": get(sl, "realtime"),

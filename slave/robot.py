@@ -68,6 +68,8 @@ def _run(node: Node) -> int:
             print("teleop slave: the operator's clock service does not answer", file=sys.stderr)
             return 4
     tracker.start()
+    # a start led by the operator is in its clock: under way or not is judged in ours (node.UNDER_WAY_S)
+    node.local_epoch = lambda epoch, leader: epoch - tracker.offset() if leader == "operator" else epoch
     # the controller's design takes up to seconds at d = 1000: before readiness, not after the start
     side = make_slave_side(scen, d, d_sm)  # supervisor + concealment + controller, as in teleop sim
     start = node.wait_start()
@@ -79,6 +81,9 @@ def _run(node: Node) -> int:
     off = tracker.offset()  # operator - slave
     ms_in.set_clock_offset(-off)
     epoch = start.epoch - off if start.leader == "operator" else start.epoch
+    snap = tracker.snapshot()
+    node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the slave, clock offset "
+                       f"operator - slave {off * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
     plant = SlavePlant(scen.plant, Ts)
     names = ("x_s", "v_s", "F_e", "u_s", "w", "dw", "e", "x_m_pred", "ms_delay", "concealed", "x_m_rx", "state",
              "saturated", "period_error_ms")
@@ -165,6 +170,14 @@ def _run(node: Node) -> int:
         node.checkpoint(n_done, result, traces)  # a kill -9 loses at most the last second
     node.publish_status(state="done", n=n_done)
     node.write_result(result(), traces())
+    st = ms_in.buf
+    err = tr["x_s"][:n_done] - tr["x_m_rx"][:n_done]  # against the master's position as played out (t - h)
+    err = err[np.isfinite(err)]
+    u = tr["u_s"][:n_done]
+    node.journal_end(f"{n_done} of {N} steps; master samples played out {st.taken_ok}, late {st.late}, lost "
+                     f"{st.lost}, concealed {side.sup.concealed}, holds {side.sup.holds}; rms x_s - x_m(t-h) "
+                     f"{1e3 * float(np.sqrt(np.mean(err ** 2))) if err.size else float('nan'):.1f} mm, max |u_s| "
+                     f"{float(np.max(np.abs(u))) if n_done else 0.0:.2f} N; missed deadlines {ticker.stats.missed}")
     if n_done != N:
         return 130
     held_late = any(e["kind"] == "delay_beyond_h" or (e["kind"] == "hold_entered" and "delay_beyond_h" in e["detail"])

@@ -201,12 +201,12 @@ def test_an_unreachable_connect_is_reported_within_5_s_and_the_run_goes_on(tmp_p
     out = tmp_path / "out"
     t0 = time.time()
     p = subprocess.Popen(CLI + ["run", "--scenario", "fast", "--duration", "4", "--out", str(out), "--quiet",
-                                "--connect", f"rerun+http://127.0.0.1:{port}/proxy"],
+                                "--rerun-connect", f"rerun+http://127.0.0.1:{port}/proxy"],
                          stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     first = p.stderr.readline()
     t_line = time.time() - t0
     stdout, stderr = p.communicate(timeout=180)
-    assert "cannot reach --connect" in first and "goes on headless" in first, first + stderr
+    assert "cannot reach --rerun-connect" in first and "goes on headless" in first, first + stderr
     assert t_line < 5.0, t_line
     assert p.returncode == 0, stdout + stderr
     s = json.loads((out / "summary.json").read_text())
