@@ -85,6 +85,7 @@ def _run(node: Node) -> int:
     peer_sub = node.session.declare_subscriber(keys.status("slave"), peer_est.on_status)
     node.on_close(peer_sub.undeclare)
     node.open_telemetry()
+    node.start_d_sm = d  # when leading: the slave conceals with the playout delay actually used here
     # leading: sync to the slave's clock while everything is idle, before the start
     start = node.wait_start(peers=["slave"] + ([] if args.direct else ["channel"]),
                             before_start=lambda: tracker.sync(16))

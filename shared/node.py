@@ -105,6 +105,9 @@ class Start:
     leader: str
     nonce: bytes = b""  # the run's nonce: bound into every sample's tag (shared/auth.py)
     sealed: bool = False
+    # the operator's playout delay in samples (its --playout-h), which the slave's concealment and
+    # master prediction need (F_e as felt at the master); None: the scenario's delay_sm
+    d_sm: int | None = None
 
 
 # a start whose epoch is further than this from the receiver's clock (beyond the run's own length
@@ -113,6 +116,7 @@ START_SKEW_S = 60.0
 # the operator and the slave never join a run this long under way (the leader republishes its start
 # every 0.5 s): their loops would run the missed steps at once. A restarted channel may (it rejoins).
 UNDER_WAY_S = 1.0
+MAX_D_SM = 1_000_000  # a start's d_sm beyond this (1000 s at 1 kHz) is refused as malformed
 TX_DIRECTION = {"operator": "ms", "slave": "sm"}
 
 
@@ -143,6 +147,7 @@ class Node:
         self.status_unreadable = 0  # status messages the leader could not read while waiting for readiness
         # the start's epoch in this host's clock (the slave sets one that uses its offset estimate)
         self.local_epoch: Callable[[float, str], float] = lambda epoch, leader: epoch
+        self.start_d_sm: int | None = None  # a leading operator puts its playout delay in the start
         self.telem: TelemetryPublisher | None = None
         self._ckpt: _CheckpointWriter | None = None
         self.session = open_session(SessionOptions.from_args(args), role,
@@ -236,11 +241,14 @@ class Node:
             if not (-START_SKEW_S - steps * self.scen.Ts < epoch - now < START_SKEW_S):
                 return "stale_start"
             leader = str(msg.get("leader", ""))
+            d_sm = msg.get("d_sm")
+            if d_sm is not None and (type(d_sm) is not int or not 0 <= d_sm <= MAX_D_SM):
+                return "bad_d_sm"
             if run_id(epoch, nonce) in (getattr(self.args, "skip_run", None) or []):
                 return "skipped_run"  # --repeat: the run a crashed predecessor was in
             if self.role != "channel" and leader != self.role and self.local_epoch(epoch, leader) < now - UNDER_WAY_S:
                 return "under_way"
-            self._start = Start(epoch, steps, leader, nonce, sealed)
+            self._start = Start(epoch, steps, leader, nonce, sealed, d_sm)
             self._tx_seal = (self.auth.bind(self.keys.name, nonce, TX_DIRECTION[self.role])
                              if self.auth is not None and self.role in TX_DIRECTION else None)
             self._start_ev.set()
@@ -292,7 +300,7 @@ class Node:
                         before_start()
                         before_start = None
                     publish_start(self.session, self.keys, self.scen.steps, leader=self.role,
-                                  nonce=self._nonce, auth=self.auth)
+                                  nonce=self._nonce, auth=self.auth, d_sm=self.start_d_sm)
                 if self._start_ev.wait(0.2):
                     if self.args.lead and self._start is not None and self._start.leader == self.role:
                         self.announce_start(self._start)
@@ -450,7 +458,7 @@ class Node:
             while not done.wait(every_s):
                 try:
                     publish_start(self.session, self.keys, start.steps, start.leader, epoch=start.epoch,
-                                  nonce=start.nonce, auth=self.auth)
+                                  nonce=start.nonce, auth=self.auth, d_sm=start.d_sm)
                 except Exception:  # noqa: BLE001 - the session is closing
                     return
 
@@ -564,13 +572,15 @@ def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:
 
 def publish_start(session: Any, keys: Keys, steps: int, leader: str, lead_s: float = 0.5,
                   clock: Callable[[], float] = time.time, epoch: float | None = None, nonce: bytes = b"",
-                  auth: SampleAuth | None = None) -> float:
+                  auth: SampleAuth | None = None, d_sm: int | None = None) -> float:
     """Put the start message: epoch = now + lead_s in the leader's clock, or the given epoch when
     republishing a start already made (late joiners accept an epoch in the past). With auth it is
-    sealed (direction "ctl") and carries the run's nonce."""
+    sealed (direction "ctl") and carries the run's nonce; d_sm: the operator's playout delay (samples)."""
     if epoch is None:
         epoch = clock() + lead_s
     msg = {"cmd": "start", "epoch": epoch, "steps": steps, "leader": leader, "nonce": bytes(nonce)}
+    if d_sm is not None:
+        msg["d_sm"] = int(d_sm)
     session.put(ctl_key(keys), _ctl_bytes(keys, msg, auth))
     return epoch
 

@@ -349,6 +349,8 @@ class _Run:
         self.auth = (None if getattr(a, "insecure", False)
                      else SampleAuth.from_file(a.sample_key) if a.sample_key is not None else SampleAuth.generate())
         self.nonce = secrets.token_bytes(NONCE_LEN)
+        # the operator's playout delay, which the slave needs for F_e as felt at the master (in the start)
+        self.d_sm = round((a.playout_h if a.playout_h is not None else scen.delay_sm) / scen.Ts)
         self.status.mode = "sealed" if self.auth is not None else "INSECURE"
 
     def run_info(self) -> dict:
@@ -494,7 +496,7 @@ class _Run:
                     sig.allow()
                     if self._wait_ready():
                         self.epoch = publish_start(router, self.keys, self.scen.steps, leader="orchestrator",
-                                                   nonce=self.nonce, auth=self.auth)
+                                                   nonce=self.nonce, auth=self.auth, d_sm=self.d_sm)
                         self._supervise()
                     sig.hold()
                 except Interrupted as e:
@@ -538,7 +540,7 @@ class _Run:
             now = time.time()
             if now >= next_pub:  # late joiners (a restarted channel) take the same start
                 publish_start(self.router, self.keys, self.scen.steps, leader="orchestrator", epoch=self.epoch,
-                              nonce=self.nonce, auth=self.auth)
+                              nonce=self.nonce, auth=self.auth, d_sm=self.d_sm)
                 next_pub = now + REPUBLISH_S
             for c in self._poll():
                 self._exited(c)

@@ -270,6 +270,15 @@ class SlaveSide:
         self.u_prev = 0.0
         self._sat_run = 0
 
+    def set_feedback_delay(self, d_sm: int) -> None:
+        """The operator's actual playout delay (samples), learnt from the start message before the
+        first tick: the F_e felt at the master, used by concealment and the master prediction, is
+        F_e(n - d_sm) of that delay, not the scenario's."""
+        if any(self._fe):
+            raise RuntimeError("set_feedback_delay() after the run began")
+        self.d_sm = d_sm
+        self._fe = deque([0.0] * (self.d + d_sm + 2), maxlen=self.d + d_sm + 2)
+
     def _fe_at(self, n: int, i: int) -> float:
         """F_e(i) from the ring (i < n); zero before the start."""
         back = n - 1 - i

@@ -77,12 +77,15 @@ def _run(node: Node) -> int:
         print("teleop slave: no start message (is the leader running?)", file=sys.stderr)
         return 4
     N = min(N, start.steps)
+    if start.d_sm is not None and start.d_sm != d_sm:  # the operator plays out at its own --playout-h
+        d_sm = start.d_sm
+        side.set_feedback_delay(d_sm)
     ms_in.bind(node.opener("ms"))  # sealed runs: the operator's samples of this run only
     off = tracker.offset()  # operator - slave
     ms_in.set_clock_offset(-off)
     epoch = start.epoch - off if start.leader == "operator" else start.epoch
     snap = tracker.snapshot()
-    node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the slave, clock offset "
+    node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the slave, {d_sm} toward the operator, clock offset "
                        f"operator - slave {off * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
     plant = SlavePlant(scen.plant, Ts)
     names = ("x_s", "v_s", "F_e", "u_s", "w", "dw", "e", "x_m_pred", "ms_delay", "concealed", "x_m_rx", "state",
@@ -97,7 +100,7 @@ def _run(node: Node) -> int:
     def result() -> dict:  # the final write's and every checkpoint's
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         sup = side.summary()
-        return {"role": "slave", "steps": n_done, "h_s": d * Ts, "d": d, "epoch_local": epoch,
+        return {"role": "slave", "steps": n_done, "h_s": d * Ts, "d": d, "d_sm": d_sm, "epoch_local": epoch,
                 "sent": n_done, "timing": ticker.stats.summary(), "master_in": ms_in.stats(),
                 "concealed": side.sup.concealed, "clock": tracker.snapshot(),
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],

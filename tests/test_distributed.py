@@ -245,3 +245,25 @@ def test_ctrl_c_stops_cleanly_without_orphans(tmp_path):
     assert s["max_abs_diff_vs_sim_m"] <= 1e-6
     left = subprocess.run(["pgrep", "-f", "--", f"--name {name}"], capture_output=True, text=True, check=False)
     assert left.stdout.strip() == "", "orphan processes: " + left.stdout
+
+
+def test_the_operators_own_playout_delay_reaches_the_slaves_concealment(tmp_path):
+    """By hand the operator may play out at its own --playout-h (0.35 s; the scenario's delay_sm is
+    0.25 s). The slave learns it from the start message and conceals a lost master sample with F_e as
+    felt at the master at that delay: the run is the offline run with the channel's own seeded drops,
+    step for step. (With the scenario's delay the concealed felt force, hence x_s, was off.)"""
+    from launch import run_roles
+
+    cfg = tmp_path / "channel.toml"
+    cfg.write_text('[ms]\ndelay_s = 0.25\nloss = {kind = "bernoulli", p = 0.15}\n[sm]\ndelay_s = 0.25\n')
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    s = run_roles(tmp_path, router_listen=ep, connect=ep, name="oph",
+                  extra={"operator": ["--playout-h", "0.35"], "channel": ["--channel-config", str(cfg), "--seed", "3"]})
+    assert s["_operator"]["d"] == 7 and s["_slave"]["d_sm"] == 7 and s["_slave"]["d"] == 5
+    dropped = [k for k in s["ms"]["channel"]["dropped_k"] if 1 <= k <= s["ms"]["consumed"]]
+    assert len(dropped) >= 3 and s["concealed"]["master_at_slave"] > 0
+    if s["ms"]["late"] == 0 and s["ms"]["lost"] == len(dropped) and s["sm"]["late"] == s["sm"]["lost"] == 0:
+        assert s["max_abs_diff_vs_sim_same_faults_m"] <= 1e-9, s["max_abs_diff_vs_sim_same_faults_m"]
+    else:  # a loaded machine added a missing sample of its own: then only close
+        assert s["max_abs_diff_vs_sim_same_faults_m"] < 0.02

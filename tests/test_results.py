@@ -31,7 +31,7 @@ CLI = [sys.executable, "-m", "teleop.shared.cli"]
 def test_run_id_is_the_same_for_the_same_start_and_differs_between_runs() -> None:
     a = run_id(1_765_650_000.25, b"\x01" * 16)
     assert a == run_id(1_765_650_000.25, b"\x01" * 16)
-    utc = datetime.datetime.fromtimestamp(1_765_650_000.25, datetime.timezone.utc)
+    utc = datetime.datetime.fromtimestamp(1_765_650_000.25, datetime.UTC)
     assert RUN_ID_RE.match(a) and a.startswith(utc.strftime("%Y%m%d-%H%M%S-")) and a.startswith("20251213-182000-")
     assert run_id(1_765_650_000.25, b"\x02" * 16) != a  # another nonce: another run
     assert run_id(1_765_650_000.25, b"") != run_id(1_765_650_000.30, b"")  # unsealed runs: by epoch
@@ -91,13 +91,13 @@ def test_repeat_children_drop_repeat_and_wait_for_their_start_without_limit() ->
 
 
 def test_repeat_without_runs_dir_is_refused_with_what_to_change() -> None:
-    r = subprocess.run(CLI + ["slave", "--repeat", "--insecure"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(CLI + ["slave", "--repeat", "--insecure"], capture_output=True, text=True, check=False, timeout=60)
     assert r.returncode == 2 and "--repeat needs --runs-dir DIR" in r.stderr
 
 
 def test_out_and_runs_dir_together_are_refused(tmp_path: Path) -> None:
     r = subprocess.run(CLI + ["slave", "--insecure", "--out", str(tmp_path / "a"), "--runs-dir", str(tmp_path / "b"),
-                              "--mode", "peer", "--wait-start", "1"], capture_output=True, text=True, timeout=60)
+                              "--mode", "peer", "--wait-start", "1"], capture_output=True, text=True, check=False, timeout=60)
     assert r.returncode == 2 and "not both" in r.stderr, r.stderr
 
 
@@ -185,7 +185,7 @@ def test_services_repeat_sessions_and_summarize_collects_each_run_over_zenoh(tmp
         assert not list((tmp_path / "chan").glob("*/channel-2.json"))  # no child took a finished run's start
         for rid, out in ((None, tmp_path / "sum-latest"), (runs[0], tmp_path / "sum-first")):
             cmd = CLI + ["summarize", "--session", name, "--mode", "client", "--connect", ep, "--out", str(out)]
-            r = subprocess.run(cmd + (["--run", rid] if rid else []), capture_output=True, text=True, timeout=120)
+            r = subprocess.run(cmd + (["--run", rid] if rid else []), capture_output=True, text=True, check=False, timeout=120)
             assert r.returncode == 0, r.stdout + r.stderr
             s = json.loads((out / "summary.json").read_text())
             assert s["run_id"] == (rid or runs[1]) and s["recording_id"] == s["run_id"]
@@ -195,7 +195,7 @@ def test_services_repeat_sessions_and_summarize_collects_each_run_over_zenoh(tmp
                                                                                 "slave.json"]
         bad = subprocess.run(CLI + ["summarize", "--session", "nobody", "--mode", "client", "--connect", ep,
                                     "--out", str(tmp_path / "none"), "--timeout", "2"],
-                             capture_output=True, text=True, timeout=60)
+                             capture_output=True, text=True, check=False, timeout=60)
         assert bad.returncode == 4 and "no process answered" in bad.stderr
         for role in ("slave", "channel"):  # SIGTERM ends a service cleanly, whatever it was doing
             procs[role].send_signal(signal.SIGTERM)
@@ -216,7 +216,7 @@ def test_run_names_the_rerun_url_rerun_connect_and_warns_on_the_old_spelling(spe
     from teleop.shared.cli import build_parser
 
     r = subprocess.run(CLI + ["run", spelling, "http://nowhere", "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, check=False, timeout=60)
     assert r.returncode == 2 and "--rerun-connect 'http://nowhere': a Rerun gRPC URL" in r.stderr
     assert ("old name of --rerun-connect" in r.stderr) == (spelling == "--connect")
     assert build_parser().parse_args(["run", spelling, "rerun+http://h:9876/proxy"]).rerun_url == \
