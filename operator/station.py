@@ -14,15 +14,17 @@ from teleop.shared.node import (
     ClockTracker,
     Node,
     PlayoutWorker,
+    Start,
     add_common_args,
     playout_steps,
     run_role,
     sample_publisher,
+    take_due,
 )
 from teleop.shared.protocol import MasterSample, SlaveSample, encode
 from teleop.shared.rt import Ticker
 from teleop.shared.sim import MasterStation
-from teleop.shared.supervisor import HOLD, STATE_CODE, OperatorSide
+from teleop.shared.supervisor import HOLD, STATE_CODE, OperatorSide, OperatorTick
 
 
 class PeerEstimate:
@@ -72,119 +74,132 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(node: Node) -> int:
-    args, scen, keys = node.args, node.scen, node.keys
-    node.install_signals()
-    Ts, N = scen.Ts, scen.steps
-    d = playout_steps(args, scen.delay_sm, Ts)
-    fb = PlayoutWorker(node.session, keys.sm_rx, d * Ts, expect=SlaveSample, Ts=Ts, auth=node.auth)
-    node.on_close(fb.close)
-    pub = sample_publisher(node.session, keys.ms_tx)
-    tracker = ClockTracker(node.session, keys.clock("slave"))
-    node.on_close(tracker.close)
-    peer_est = PeerEstimate()
-    peer_sub = node.session.declare_subscriber(keys.status("slave"), peer_est.on_status)
-    node.on_close(peer_sub.undeclare)
-    node.open_telemetry()
-    node.start_d_sm = d  # when leading: the slave conceals with the playout delay actually used here
-    # leading: sync to the slave's clock while everything is idle, before the start
-    start = node.wait_start(peers=["slave"] + ([] if args.direct else ["channel"]),
-                            before_start=lambda: tracker.sync(16))
+    op = OperatorRun(node)
+    start = op.wait()
     if start is None:
         print("teleop operator: no start message (is the leader running?)", file=sys.stderr)
         return 4
-    N = min(N, start.steps)
-    fb.bind(node.opener("sm"))  # sealed runs: the slave's samples of this run only
-    tracker.sync(4)
-    tracker.start()
-    snap = tracker.snapshot()
-    node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the operator, clock offset "
-                       f"slave - operator {snap['offset'] * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
-    master = MasterStation(scen.plant, Ts)
-    side = OperatorSide(scen.model, Ts, scen.supervisor)  # conceal, then fade the felt force, as in teleop sim
-    F = scen.force(np.arange(N) * Ts)
-    tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed", "state",
-                                          "felt_gain")}
-    ticker = Ticker(start.epoch, Ts)
-    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-    n_done = 0
-    logged_events = 0
-    own_offset_until = -1  # after a clock step, trust only our own estimate for a while
-    peers = ("slave",) if args.direct else ("slave", "channel")
-
-    def result() -> dict:  # the final write's and every checkpoint's
-        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-        sup = side.summary()
-        return {"role": "operator", "steps": n_done, "h_s": d * Ts, "d": d, "epoch": start.epoch,
-                "sent": n_done, "timing": ticker.stats.summary(), "feedback": fb.stats(),
-                "concealed": side.sup.concealed, "clock": tracker.snapshot(),
-                "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
-                               "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
-                "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
-                "force": scen.force.name, "realtime": getattr(node, "realtime", None),
-                "peers": node.liveness.snapshot(),
-                "ctl_rejected": dict(node.ctl_rejected),
-                "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)}
-
-    def traces() -> dict:
-        return {k: v[:n_done] for k, v in tr.items()}
-
-    for n in range(N):
+    op.begin(start)
+    for n in range(op.N):
         if node.stop.is_set():
             break
-        ticker.wait(n)
-        for ev in ticker.drain_events():  # this host's wall clock stepped; ticks are on CLOCK_MONOTONIC
-            node.event("wall_clock_step", f"{ev['step_s']:+.3f} s", n=n)
-        for ev in tracker.drain_events():  # the offset re-based after a step of either clock
-            node.event("clock_step", f"{ev['step_s']:+.3f} s ({ev['cause']} clock)", n=n)
-            own_offset_until = n + round(2.0 / Ts)  # the slave's published estimate is stale now
+        op.tick(n)
+    return op.finish()
+
+
+class OperatorRun:
+    """One run of the operator station: the master device (1) under F_h, the slave's samples played
+    out at constant h, the supervisor's felt force, a master sample sent each tick."""
+
+    FIELDS = ("x_s", "v_s", "F_e", "u_s")  # of a slave sample, as the supervisor takes them
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        args, scen, keys = node.args, node.scen, node.keys
+        node.install_signals()
+        self.Ts, self.N = scen.Ts, scen.steps
+        self.d = playout_steps(args, scen.delay_sm, self.Ts)
+        self.fb = PlayoutWorker(node.session, keys.sm_rx, self.d * self.Ts, expect=SlaveSample, Ts=self.Ts,
+                                auth=node.auth)
+        node.on_close(self.fb.close)
+        self.pub = sample_publisher(node.session, keys.ms_tx)
+        self.tracker = ClockTracker(node.session, keys.clock("slave"))
+        node.on_close(self.tracker.close)
+        self.peer_est = PeerEstimate()
+        peer_sub = node.session.declare_subscriber(keys.status("slave"), self.peer_est.on_status)
+        node.on_close(peer_sub.undeclare)
+        node.open_telemetry()
+        node.start_d_sm = self.d  # when leading: the slave conceals with the playout delay actually used here
+        self.peers = ("slave",) if args.direct else ("slave", "channel")
+        self.n_done = 0
+
+    def wait(self) -> Start | None:
+        # leading: sync to the slave's clock while everything is idle, before the start
+        return self.node.wait_start(peers=list(self.peers), before_start=lambda: self.tracker.sync(16))
+
+    def begin(self, start: Start) -> None:
+        node, scen, Ts, d = self.node, self.node.scen, self.Ts, self.d
+        self.start = start
+        self.N = N = min(self.N, start.steps)
+        self.fb.bind(node.opener("sm"))  # sealed runs: the slave's samples of this run only
+        self.tracker.sync(4)
+        self.tracker.start()
+        snap = self.tracker.snapshot()
+        node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the operator, clock "
+                           f"offset slave - operator {snap['offset'] * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
+        self.master = MasterStation(scen.plant, Ts)
+        self.side = OperatorSide(scen.model, Ts, scen.supervisor)  # conceal, then fade the felt force, as teleop sim
+        self.F = scen.force(np.arange(N) * Ts)
+        self.tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed", "state",
+                                                   "felt_gain")}
+        self.ticker = Ticker(start.epoch, Ts)
+        self.cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+        self.logged_events = 0
+        self.own_offset_until = -1  # after a clock step, trust only our own estimate for a while
+
+    def tick(self, n: int) -> None:
+        node, fb, tracker, tr, Ts = self.node, self.fb, self.tracker, self.tr, self.Ts
+        self.ticker.wait(n)
+        if node.tick_events(n, self.ticker, tracker):  # the offset re-based after a step of either clock
+            self.own_offset_until = n + round(2.0 / Ts)  # the slave's published estimate is stale now
             fb.set_clock_offset(-tracker.offset())
-        for ev in node.liveness.drain_events():  # peer_seen / peer_lost / peer_back
-            if ev["kind"] != "peer_seen":
-                node.event(ev["kind"], ev["role"], n=n)
         if n % 10 == 0 and tracker.has_estimate():
-            off = -tracker.offset() if n < own_offset_until or tracker.stepping else best_offset(tracker, peer_est)
-            fb.set_clock_offset(off)  # receiver - sender
-        j = n - d
-        delay = np.nan
-        if j <= 0:
-            vec = np.zeros(4)  # zero initial conditions: nothing was felt before the start
-        else:
-            got = fb.take(j)
-            s = got.sample if got is not None else None
-            vec = None
-            if s is not None:
-                vec = np.array([s.x_s, s.v_s, s.F_e, s.u_s])
-                delay = got.delay
-        late = len(fb.drain_late())
-        alive = [node.liveness.alive(r) for r in peers]
-        out = side.tick(n, vec, peer_alive=False if any(a is False for a in alive) else None, late=late)
-        F_ef = out.F_e_felt
-        tr["x_m"][n], tr["v_m"][n] = master.X
-        tr["F_h"][n], tr["F_e_felt"][n] = F[n], F_ef
-        new = master.step(float(F[n]), F_ef)
-        pub.put(node.seal(encode(MasterSample(seq=n + 1, k=n + 1, t_send=time.time(), x_m=float(new[0]),
-                                              v_m=float(new[1]), F_h=float(F[n]), F_e_felt=F_ef))))
-        ticker.done()
+            stale = n < self.own_offset_until or tracker.stepping
+            fb.set_clock_offset(-tracker.offset() if stale else best_offset(tracker, self.peer_est))  # rx - tx
+        vec, delay, late = take_due(fb, n, self.d, self.FIELDS)
+        out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late)
+        F_ef, F_h = out.F_e_felt, float(self.F[n])
+        tr["x_m"][n], tr["v_m"][n] = self.master.X
+        tr["F_h"][n], tr["F_e_felt"][n] = F_h, F_ef
+        new = self.master.step(F_h, F_ef)
+        self.pub.put(node.seal(encode(MasterSample(seq=n + 1, k=n + 1, t_send=time.time(), x_m=float(new[0]),
+                                                   v_m=float(new[1]), F_h=F_h, F_e_felt=F_ef))))
+        self.ticker.done()
         tr["sm_delay"][n], tr["concealed"][n] = delay, float(out.concealed)
         tr["state"][n], tr["felt_gain"][n] = STATE_CODE[out.state], out.gain
-        st = fb.buf
-        node.log(n, {"x_m": tr["x_m"][n], "F_h": F[n], "F_e_felt": F_ef,  # telemetry.FIELDS["operator"]
+        self._report(n, out, delay)
+        self.n_done = n + 1
+        node.checkpoint(self.n_done, self.result, self.traces)  # a kill -9 loses at most the last second
+
+    def _report(self, n: int, out: OperatorTick, delay: float) -> None:
+        """Telemetry for the monitor, the supervisor's events, the status message."""
+        node, st, tr = self.node, self.fb.buf, self.tr
+        node.log(n, {"x_m": tr["x_m"][n], "F_h": tr["F_h"][n], "F_e_felt": out.F_e_felt,  # telemetry.FIELDS
                      "sm_delay": delay, "sm_depth": st.depth, "sm_late": st.late, "sm_lost": st.lost,
-                     "sm_duplicates": st.duplicate, "sm_rejected": fb.decoder.rejected_total,
+                     "sm_duplicates": st.duplicate, "sm_rejected": self.fb.decoder.rejected_total,
                      "state": tr["state"][n], "felt_gain": out.gain,
-                     "period_error_ms": ticker.stats.last_error * 1e3, "missed": ticker.stats.missed})
-        logged_events = node.report_events(side.sup.events, logged_events)
+                     "period_error_ms": self.ticker.stats.last_error * 1e3, "missed": self.ticker.stats.missed})
+        self.logged_events = node.report_events(self.side.sup.events, self.logged_events)
         if n % 10 == 0 or out.state == HOLD:
             node.publish_status(state="running", n=n, x_m=float(tr["x_m"][n]), late=st.late, lost=st.lost,
                                 delay=None if np.isnan(delay) else float(delay), supervisor=out.state,
                                 felt_gain=out.gain)
-        n_done = n + 1
-        node.checkpoint(n_done, result, traces)  # a kill -9 loses at most the last second
-    node.publish_status(state="done", n=n_done)
-    node.write_result(result(), traces())
-    st = fb.buf
-    felt = tr["F_e_felt"][:n_done]
-    node.journal_end(f"{n_done} of {N} steps, {n_done} master samples sent; slave samples played out "
-                     f"{st.taken_ok}, late {st.late}, lost {st.lost}, concealed {side.sup.concealed}; max |F_e felt| "
-                     f"{float(np.max(np.abs(felt))) if n_done else 0.0:.2f} N; missed deadlines {ticker.stats.missed}")
-    return 0 if n_done == N else 130
+
+    def result(self) -> dict:  # the final write's and every checkpoint's
+        node, tracker, peer_est = self.node, self.tracker, self.peer_est
+        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+        sup = self.side.summary()
+        return {"role": "operator", "steps": self.n_done, "h_s": self.d * self.Ts, "d": self.d,
+                "epoch": self.start.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(),
+                "feedback": self.fb.stats(), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
+                "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
+                               "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
+                "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
+                "force": node.scen.force.name, "realtime": getattr(node, "realtime", None),
+                "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
+                "status_unreadable": node.status_unreadable,
+                "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (self.cpu0.ru_utime + self.cpu0.ru_stime)}
+
+    def traces(self) -> dict:
+        return {k: v[:self.n_done] for k, v in self.tr.items()}
+
+    def finish(self) -> int:
+        node, n_done, st = self.node, self.n_done, self.fb.buf
+        node.publish_status(state="done", n=n_done)
+        node.write_result(self.result(), self.traces())
+        felt = self.tr["F_e_felt"][:n_done]
+        node.journal_end(f"{n_done} of {self.N} steps, {n_done} master samples sent; slave samples played out "
+                         f"{st.taken_ok}, late {st.late}, lost {st.lost}, concealed {self.side.sup.concealed}; max "
+                         f"|F_e felt| {float(np.max(np.abs(felt))) if n_done else 0.0:.2f} N; missed deadlines "
+                         f"{self.ticker.stats.missed}")
+        return 0 if n_done == self.N else 130

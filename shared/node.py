@@ -311,6 +311,26 @@ class Node:
             if sub is not None:
                 sub.undeclare()
 
+    def tick_events(self, n: int, ticker: Any, tracker: ClockTracker) -> bool:
+        """Once per tick: this host's wall-clock steps (the ticks run on CLOCK_MONOTONIC), the clock
+        estimator's re-basings after a step of either clock, and the peers' liveness changes, each
+        recorded as an event at step n. True when the offset re-based: the caller re-applies it."""
+        for ev in ticker.drain_events():
+            self.event("wall_clock_step", f"{ev['step_s']:+.3f} s", n=n)
+        stepped = False
+        for ev in tracker.drain_events():
+            self.event("clock_step", f"{ev['step_s']:+.3f} s ({ev['cause']} clock)", n=n)
+            stepped = True
+        for ev in self.liveness.drain_events():  # peer_seen / peer_lost / peer_back
+            if ev["kind"] != "peer_seen":
+                self.event(ev["kind"], ev["role"], n=n)
+        return stepped
+
+    def peer_alive(self, peers: tuple[str, ...]) -> bool | None:
+        """False when a peer's liveliness token is gone (the supervisor then holds at once), else None
+        (unknown or alive: the samples decide)."""
+        return False if any(self.liveness.alive(r) is False for r in peers) else None
+
     def _started(self, st: Start | None) -> None:
         """The run's id, and its folder: DIR/<run-id>/ under --runs-dir (a stem of our own in it), or
         --out served under the run's id."""
@@ -559,6 +579,27 @@ def run_role(role: str, args: argparse.Namespace, body: Callable[[Node], int]) -
         return 2
     finally:
         node.close()
+
+
+def take_due(worker: PlayoutWorker, n: int, d: int, fields: tuple[str, ...]) -> tuple[np.ndarray | None, float, int]:
+    """The peer's sample due at tick n (step k = n - d: played out at the constant delay h = d Ts) as
+    the vector of its `fields`, its reconstructed one-way delay (NaN when none), and how many samples
+    came late since the last tick. Before k = 1: the zero initial conditions both ends know. None:
+    not there at its tick (the supervisor conceals, then holds). The operator's and the slave's loops
+    both take their samples here."""
+    j = n - d
+    delay = float("nan")
+    vec: np.ndarray | None
+    if j <= 0:
+        vec = np.zeros(len(fields))
+    else:
+        got = worker.take(j)
+        vec = None
+        if got is not None:
+            s = got.sample
+            vec = np.array([getattr(s, f) for f in fields])
+            delay = got.delay
+    return vec, delay, len(worker.drain_late())
 
 
 def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:
