@@ -98,16 +98,18 @@ class Direction(SubscribedWorker):
             self.cv.notify()
 
     def _run(self) -> None:
-        with self.cv:
-            while not self._stop:
-                if self.heap and self.heap[0][0] <= time.time():
-                    t, _, payload, k, t_send_local = heapq.heappop(self.heap)
-                    now = time.time()
-                    self.pub.put(payload)
-                    self._record(k, now - t, now - t_send_local)
-                    continue
-                timeout = min(self.heap[0][0] - time.time(), 0.5) if self.heap else 0.5
-                self.cv.wait(max(timeout, 0.0))
+        while True:
+            with self.cv:
+                while not self._stop and not (self.heap and self.heap[0][0] <= time.time()):
+                    timeout = min(self.heap[0][0] - time.time(), 0.5) if self.heap else 0.5
+                    self.cv.wait(max(timeout, 0.0))
+                if self._stop:
+                    return
+                t, _, payload, k, t_send_local = heapq.heappop(self.heap)
+                now = time.time()
+                self._record(k, now - t, now - t_send_local)
+            # a put can block (congestion control BLOCK): never with the lock the callback needs
+            self.pub.put(payload)
 
     def _record(self, k: int, error: float, applied: float) -> None:
         self.errors.append(error)
@@ -128,7 +130,7 @@ class Direction(SubscribedWorker):
     def stats(self) -> dict:
         with self.cv:
             s = self.imp.stats()
-            reasons = dict(self.decoder.rejected) | {k: v for k, v in self.refused.items() if v}
+            reasons = self.decoder.reasons() | {k: v for k, v in self.refused.items() if v}
             s["rejected"] = sum(reasons.values())
             s["rejected_reasons"] = reasons
             s["pending"] = len(self.heap)
@@ -202,12 +204,13 @@ def _run(node: Node) -> int:
         n = int((time.time() - epoch_local) / scen.Ts)
         if 0 <= n < steps:  # after the last step only the in-flight samples are forwarded
             vals: dict[str, float] = {}  # telemetry.FIELDS["channel"]
+            errs: list[float] = []
             for k, d in dirs.items():
                 with d.cv:
                     vals[f"{k}_dropped"] = d.imp.dropped_loss + d.imp.dropped_outage
                     vals[f"{k}_duplicated"] = d.imp.duplicated
+                    errs += d.errors[-20:]
             # the channel's timing: how late it forwarded relative to the emulated release instant
-            errs = dirs["ms"].errors[-20:] + dirs["sm"].errors[-20:]
             if errs:
                 vals["forward_error_ms"] = 1e3 * max(errs)
             node.log(n, vals)

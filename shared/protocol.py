@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import re
 import struct
+import threading
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -317,13 +318,17 @@ class Decoder:
     everything) only sealed samples with a valid tag are accepted (rejects: `unsigned`, `bad_mac`);
     without it an envelope is skipped unverified (the channel, and --insecure receivers).
     A message longer than MAX_PAYLOAD_BYTES + the 44-byte envelope header is `too_large` first,
-    keyed or not, before any tag is computed."""
+    keyed or not, before any tag is computed.
+
+    Thread-safe counters: a Zenoh callback decodes while a loop thread reads the counts, so every
+    update and every read of them holds the decoder's lock (only the counting, never the decode)."""
 
     def __init__(self, auth: SampleAuth | Seal | None = None) -> None:
         self.auth = auth
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.last_error: DecodeError | None = None
+        self._lock = threading.Lock()
 
     def __call__(self, payload: Any) -> Sample | None:
         return self.decode(payload)
@@ -343,20 +348,32 @@ class Decoder:
                 payload = peek(payload)
             sample = decode(payload)
         except DecodeError as e:
-            self.rejected[e.reason] += 1
-            self.last_error = e
+            self._reject(e)
             return None
         except Exception as e:  # noqa: BLE001 - a dropped sample is always better than a dead process
-            self.rejected["internal"] += 1
-            self.last_error = DecodeError("internal", repr(e))
+            self._reject(DecodeError("internal", repr(e)))
             return None
-        self.accepted += 1
+        with self._lock:
+            self.accepted += 1
         return sample
+
+    def _reject(self, e: DecodeError) -> None:
+        with self._lock:
+            self.rejected[e.reason] += 1
+            self.last_error = e
 
     @property
     def rejected_total(self) -> int:
-        return sum(self.rejected.values())
+        with self._lock:
+            return sum(self.rejected.values())
+
+    def reasons(self) -> dict[str, int]:
+        """A copy of the rejects by reason (iterating `rejected` itself races with the callback)."""
+        with self._lock:
+            return dict(self.rejected)
 
     def stats(self) -> dict[str, Any]:
-        return {"accepted": self.accepted, "rejected": self.rejected_total, "by_reason": dict(self.rejected)}
+        with self._lock:
+            return {"accepted": self.accepted, "rejected": sum(self.rejected.values()),
+                    "by_reason": dict(self.rejected)}
 

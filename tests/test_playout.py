@@ -1,4 +1,7 @@
+import heapq
 import math
+import threading
+import time
 import types
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -444,6 +447,39 @@ class FakeSession:
 
 def _zsample(payload: bytes):
     return types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda: payload))
+
+
+def test_channel_direction_puts_without_holding_its_lock():
+    """A put that blocks (congestion control BLOCK) must not stall the subscriber callback, which
+    needs the direction's lock for every arrival."""
+    from teleop.channel.emulator import Direction
+
+    in_put, done = threading.Event(), threading.Event()
+    lock_free: list[bool] = []
+    put: list[bytes] = []
+
+    def blocking_put(payload: bytes) -> None:
+        in_put.set()
+        done.wait(5)
+        put.append(payload)
+
+    d = Direction.__new__(Direction)
+    d.errors, d.forward_error, d.applied_by_k, d.heap = [], Stats(), OrderedDict(), []
+    d.pub = types.SimpleNamespace(put=blocking_put)
+    d.tracker = types.SimpleNamespace(close=lambda: None)
+    d._start(FakeSession(), "src", "channel:test")
+    t0 = time.time()
+    with d.cv:
+        heapq.heappush(d.heap, (t0, 1, b"sample-7", 7, t0 - 0.25))
+        d.cv.notify()
+    assert in_put.wait(5)
+    lock_free.append(d.cv.acquire(timeout=1.0))  # what the callback does for the next arrival
+    if lock_free[0]:
+        d.cv.release()
+    done.set()
+    d.close()
+    assert lock_free == [True] and put == [b"sample-7"]
+    assert list(d.applied_by_k) == [7] and d.applied_by_k[7] >= 0.25 and len(d.errors) == 1
 
 
 def test_playout_worker_type_checks_from_the_first_sample_and_takes_at_its_clock():

@@ -1,4 +1,6 @@
 import math
+import threading
+from collections import Counter
 
 import msgpack
 import numpy as np
@@ -231,6 +233,32 @@ def test_decoder_counts():
     assert dec.rejected_total == 4
     assert dec.last_error is not None and dec.last_error.reason == "not_msgpack"
     assert dec.stats() == {"accepted": 1, "rejected": 4, "by_reason": {"not_msgpack": 2, "non_finite": 2}}
+
+
+def test_decoder_reads_wait_for_an_update_in_progress():
+    """The Zenoh callback counts while the loop reads: a read never sees half an update."""
+    entered, release = threading.Event(), threading.Event()
+
+    class SlowCounter(Counter):
+        def __setitem__(self, key: str, value: int) -> None:  # the callback thread, preempted mid-update
+            entered.set()
+            release.wait(5)
+            super().__setitem__(key, value)
+
+    dec = Decoder()
+    dec.rejected = SlowCounter()
+    writer = threading.Thread(target=dec, args=(b"\xc1",))
+    writer.start()
+    assert entered.wait(5)
+    got: list[tuple] = []
+    reader = threading.Thread(target=lambda: got.append((dec.rejected_total, dec.reasons(), dec.stats())))
+    reader.start()
+    reader.join(0.2)
+    assert reader.is_alive() and got == []  # blocked behind the update
+    release.set()
+    writer.join(5)
+    reader.join(5)
+    assert got == [(1, {"not_msgpack": 1}, {"accepted": 0, "rejected": 1, "by_reason": {"not_msgpack": 1}})]
 
 
 def _random_value(rng: np.random.Generator, depth: int = 0) -> object:
