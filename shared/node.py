@@ -117,6 +117,7 @@ class Node:
         self._ctl_seal = self.auth.bind(self.keys.name, b"", "ctl") if self.auth is not None else None
         self._tx_seal: Seal | None = None
         self.ctl_rejected: dict[str, int] = {}
+        self.status_unreadable = 0  # status messages (unsealed) the leader's wait_start could not read
         self._nonce = secrets.token_bytes(NONCE_LEN)  # used when this process leads the start
         self.out: Path | None = args.out
         self.stop = threading.Event()
@@ -235,10 +236,12 @@ class Node:
         sub = None
         if self.args.lead:
             def on_status(s: Any) -> None:
-                with contextlib.suppress(Exception):
+                try:
                     m = msgpack.unpackb(s.payload.to_bytes())
                     if m.get("state") == "ready":
                         ready.add(m.get("role"))
+                except Exception:  # noqa: BLE001 - anyone may put there: counted, never raised into Zenoh
+                    self.status_unreadable += 1
             sub = self.session.declare_subscriber(f"{self.keys.prefix}/status/*", on_status)
         try:
             while not self.stop.is_set() and time.time() < deadline:

@@ -193,6 +193,30 @@ def test_node_holds_its_token_and_watches_the_others(router: str) -> None:
             node.close()
 
 
+def test_a_leading_node_counts_the_status_messages_it_cannot_read(router: str) -> None:
+    """Status is unsealed: garbage there is counted (Node.status_unreadable) and the wait goes on."""
+    import argparse
+
+    import msgpack
+    from teleop.shared.node import Node, add_common_args
+
+    p = argparse.ArgumentParser()
+    add_common_args(p, "operator")
+    args = p.parse_args(["--scenario", "fast", "--name", "unreadable", "--insecure", "--mode", "client",
+                         "--connect", router, "--no-rerun", "--lead", "--wait-start", "1.5"])
+    node = Node("operator", args)
+    try:
+        assert node.status_unreadable == 0
+        with open_session(SessionOptions(mode="client", connect=[router]), "slave") as s:
+            key = node.keys.status("slave")
+            threading.Timer(0.5, lambda: [s.put(key, b) for b in (b"\xc1", msgpack.packb([1, 2]),
+                                                                  msgpack.packb({"state": "busy"}))]).start()
+            assert node.wait_start(peers=["slave"]) is None  # never ready: the wait ends at --wait-start
+        assert node.status_unreadable == 2  # not msgpack, not a map; the well-formed one is read
+    finally:
+        node.close()
+
+
 # ----------------------------------------------------------------------------- access control
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
