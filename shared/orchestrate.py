@@ -14,7 +14,7 @@ a link loss: reported as an event, the run goes on, and --restart-channel-after 
 start message is republished every REPUBLISH_S, so the new channel rejoins the running session).
 
 Exit codes: 0 done; 2 bad input, nothing started; 3 the router could not open; 4 a process failed or was not ready before the
-start; 5 the operator or the slave died (or the run overran), partial summary; 6 the channel died and
+start, or the orchestrator itself failed (one line on stderr); 5 the operator or the slave died (or the run overran), partial summary; 6 the channel died and
 was not running again at the end, summary with the events; 128 + N stopped by signal N (130 Ctrl-C,
 143 SIGTERM, 129 SIGHUP), partial summary."""
 
@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import zenoh
 
 from .auth import ENV_KEY, NONCE_LEN, SampleAuth
 from .frontdoor import OutDir, scenario_for, seconds, warn
@@ -109,14 +110,20 @@ class Status:
         self.last: dict[str, dict] = {}
         self.x_m: dict[int, float] = {}
         self.mode = ""  # "sealed" or "INSECURE", in front of the line
+        self.unreadable = 0  # status messages that could not be read (orchestrator.json)
 
     def on_sample(self, sample: Any) -> None:
+        """The Zenoh callback: it counts what it cannot read and never raises into Zenoh."""
         try:
             m = msgpack.unpackb(sample.payload.to_bytes())
+            if not isinstance(m, dict):  # status is unsealed: anything may arrive there
+                raise TypeError(f"a status message is a {type(m).__name__}, not a map")
+            self._take(m)
         except Exception:  # noqa: BLE001 - status is informational
-            return
-        if not isinstance(m, dict):  # status is unsealed: anything may arrive there
-            return
+            with self.lock:
+                self.unreadable += 1
+
+    def _take(self, m: dict) -> None:
         with self.lock:
             role = m.get("role", "?")
             if m.get("state") == "done":  # keep the last running numbers on the status line
@@ -124,8 +131,7 @@ class Status:
             else:
                 self.last[role] = m
             if m.get("role") == "operator" and "x_m" in m:
-                with contextlib.suppress(TypeError, ValueError, OverflowError):
-                    self.x_m[int(m["n"])] = float(m["x_m"])
+                self.x_m[int(m["n"])] = float(m["x_m"])
 
     def ready(self, roles: list[str]) -> bool:
         with self.lock:
@@ -212,16 +218,26 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
 def run(a: argparse.Namespace) -> int:
     scen, notes = check_inputs(a)
     warn("run", notes)
-    out = OutDir.claim(a.out, scen.name, overwrite=a.overwrite)
+    try:
+        out = OutDir.claim(a.out, scen.name, overwrite=a.overwrite)
+    except OSError as e:  # e.g. an --out this user may not create
+        return _fail(f"cannot use the output folder: {e}", 2)
     if a.out is None:
         print(f"teleop run: writing to {out.path}", file=sys.stderr)
     try:
         return _Run(a, scen, out.path).main()
     except SessionError as e:  # the embedded router: e.g. --port in use
-        print(f"teleop run: {e}", file=sys.stderr)
-        return 3
+        return _fail(str(e), 3)
+    except (RuntimeError, OSError, zenoh.ZError) as e:  # the orchestrator's own failure; main() stopped the children
+        return _fail(f"{type(e).__name__}: {e}", EXIT_NOT_READY)
     finally:
         out.close()
+
+
+def _fail(msg: str, code: int) -> int:
+    """One line on stderr, no traceback; returns the exit code."""
+    print(f"teleop run: {' '.join(msg.split())}", file=sys.stderr)
+    return code
 
 
 class Interrupted(Exception):
@@ -630,7 +646,8 @@ class _Run:
                "children": [{"name": c.name, "pid": c.p.pid, "rc": c.rc} for c in kids],
                "viewer": None if self.viewer is None else {"pid": self.viewer.proc.pid, "grpc_url": self.viewer.grpc_url,
                                                             "web_url": self.viewer.web_url},
-               "events": self.events, "realtime": getattr(self, "realtime", None)}
+               "events": self.events, "realtime": getattr(self, "realtime", None),
+               "status_unreadable": self.status.unreadable}
         (self.parts / "orchestrator.json").write_text(json.dumps(doc, indent=2) + "\n")
         from .summary import assemble, print_table
 

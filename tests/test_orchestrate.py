@@ -280,3 +280,37 @@ def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
     for d in ("ms", "sm"):
         assert c2["directions"][d]["forwarded"] > 40, c2["directions"][d]  # about the last 4.5 s of 8
     assert json.loads((parts / "slave.json").read_text())["steps"] == 160
+
+
+def test_the_status_callback_counts_what_it_cannot_read():
+    """Status is unsealed: whatever arrives there is counted, never raised into Zenoh."""
+    import types
+
+    import msgpack
+    from teleop.shared.orchestrate import Status
+
+    st = Status()
+    payloads = [b"\xc1", msgpack.packb([1, 2]), msgpack.packb({"role": [1]}),  # role unhashable
+                msgpack.packb({"role": "operator", "x_m": 0.1}),  # x_m without its step n
+                msgpack.packb({"role": "operator", "state": "running", "n": 3, "x_m": 0.25}),
+                msgpack.packb({"role": "slave", "state": "ready"})]
+    for b in payloads:
+        st.on_sample(types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda b=b: b)))
+    assert st.unreadable == 4
+    assert st.x_m == {3: 0.25} and st.ready(["operator", "slave"])
+
+
+def test_an_orchestrator_failure_is_one_line_and_an_exit_code(tmp_path, monkeypatch, capsys):
+    from teleop.shared import orchestrate
+    from teleop.shared.cli import main
+
+    def fail(self):
+        raise RuntimeError("the router went away\nwhile publishing")
+
+    monkeypatch.setattr(orchestrate._Run, "main", fail)
+    assert main(["run", "--duration", "1", "--out", str(tmp_path / "out"), "--quiet"]) == orchestrate.EXIT_NOT_READY
+    err = capsys.readouterr().err
+    assert err == "teleop run: RuntimeError: the router went away while publishing\n"
+    assert main(["run", "--duration", "1", "--out", "/sys/teleop-no-such-out", "--quiet"]) == 2  # mkdir refused
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop run: cannot use the output folder: [Errno")
