@@ -314,3 +314,41 @@ def test_an_orchestrator_failure_is_one_line_and_an_exit_code(tmp_path, monkeypa
     assert main(["run", "--duration", "1", "--out", "/sys/teleop-no-such-out", "--quiet"]) == 2  # mkdir refused
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith("teleop run: cannot use the output folder: [Errno")
+
+
+def _fds_into(folder: Path) -> list[str]:
+    """What this process holds open below folder (from /proc/self/fd)."""
+    held = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # the descriptor of the listing itself, closed by now
+            continue
+        if target.startswith(str(folder)):
+            held.append(target)
+    return held
+
+
+def test_teleop_run_holds_no_descriptor_of_its_folder_while_and_after_it_runs(tmp_path, monkeypatch, capsys):
+    """The children's logs are theirs: the orchestrator closes its copy once a child is spawned, and
+    after the run nothing below --out is open (child logs, the folder's lock, results)."""
+    from teleop.shared import orchestrate
+    from teleop.shared.cli import main
+
+    out = tmp_path / "out"
+    during: list[list[str]] = []
+    wait_ready = orchestrate._Run._wait_ready
+
+    def spy(self):
+        ok = wait_ready(self)
+        during.append(sorted(p for p in _fds_into(out) if p.endswith(".log")))
+        return ok
+
+    monkeypatch.setattr(orchestrate._Run, "_wait_ready", spy)
+    assert main(["run", "--scenario", "paper-1", "--duration", "1", "--out", str(out), "--quiet",
+                 "--name", f"fds{os.getpid()}"]) == 0
+    assert during == [[]]
+    assert sorted(p.name for p in (out / "parts").glob("*.log")) == ["channel.log", "monitor.log", "operator.log",
+                                                                    "slave.log"]
+    assert _fds_into(out) == []
+    capsys.readouterr()
