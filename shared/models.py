@@ -111,13 +111,6 @@ class DiscreteMech:
         return out
 
 
-def double_integrator(Ts: float, gain: float = 1.0) -> DiscreteMech:
-    """Eq. (11): y'' = gain * w, ZOH-discretised."""
-    A = np.array([[0.0, 1.0], [0.0, 0.0]])
-    B = np.array([[0.0], [gain]])
-    return DiscreteMech(*zoh(A, B, Ts))
-
-
 def environment_force(env: MechParams, x: float, v: float) -> float:
     """Eq. (3)."""
     return env.B * v + env.K * x

@@ -108,12 +108,6 @@ def solve_diophantine(A: np.ndarray, B: np.ndarray, J: int, C: np.ndarray | None
     return Diophantine(Es, Fs, Gs, Hs)
 
 
-def apply(p: np.ndarray, hist_newest_first: np.ndarray) -> float:
-    """p(z^-1) x(k) given [x(k), x(k-1), ...]."""
-    n = len(p)
-    return float(np.dot(p, hist_newest_first[:n]))
-
-
 def ss_to_poly(Ad: np.ndarray, Bd: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Discrete state space (single input, output c x) to A(z^-1) y(k) = B(z^-1) u(k-1).
 
@@ -129,15 +123,3 @@ def ss_to_poly(Ad: np.ndarray, Bd: np.ndarray, c: np.ndarray) -> tuple[np.ndarra
         x = Ad @ x
     B = pmul(A, markov)[:n]
     return np.asarray(A, float), B
-
-
-def predict_free_and_forced(dio: Diophantine, j: int, du_future: np.ndarray, du_past: np.ndarray,
-                            y_hist: np.ndarray) -> float:
-    """Eq. (25) for one j: G_j Delta u(k+j-1) + H_j Delta u(k-1) + F_j y(k).
-
-    du_future = [Delta u(k), ..., Delta u(k+j-1)], du_past = [Delta u(k-1), Delta u(k-2), ...],
-    y_hist = [y(k), y(k-1), ...].
-    """
-    G, H, F = dio.G[j - 1], dio.H[j - 1], dio.F[j - 1]
-    forced = float(np.dot(G[::-1], du_future[:j]))  # G_j applied at k+j-1: g0 multiplies Delta u(k+j-1)
-    return forced + apply(H, du_past) + apply(F, y_hist)

@@ -611,13 +611,3 @@ class ClockClient:
         if self.estimator is not None:
             self.estimator.add(t1, t2, t3, t4)
         return t1, t2, t3, t4
-
-    def sync(self, n: int = 16, interval_s: float = 0.02) -> ClockEstimator:
-        """n exchanges interval_s apart (failed ones skipped); returns the estimator."""
-        if self.estimator is None:
-            raise ValueError("ClockClient(feed=False) has no estimator to sync")
-        for i in range(n):
-            self.exchange()
-            if i + 1 < n:
-                _sleep(interval_s)
-        return self.estimator

@@ -57,8 +57,6 @@ class SlavePlant:
 class PDController:
     """Baseline: u_s = Kp (x_m(n-d) - x_s) + Kd (v_m(n-d) - v_s)."""
 
-    REGS: tuple[str, ...] = ()
-
     def __init__(self, Kp: float, Kd: float, limits: ActuatorLimits = NO_LIMITS, Ts: float = 0.05):
         self.Kp, self.Kd = Kp, Kd
         self.limits, self.Ts = limits, Ts
@@ -86,8 +84,6 @@ class PDController:
 class OpenLoopController:
     """Baseline: the Pi-free open loop (7) alone, u_s = M_s a_m + B_se v_m + K_se x_m at the predicted
     master state h ahead (F_h held, F_e felt from the slave's own force history)."""
-
-    REGS = ("fe",)
 
     def __init__(self, model: PlantParams, Ts: float, d: int, limits: ActuatorLimits = NO_LIMITS):
         self.pred = MasterPredictor(model, Ts, d)
@@ -252,7 +248,6 @@ class Loop:
                                self.ctrl.pack()])
 
     def unpack(self, vec: np.ndarray) -> None:
-        i = 0
         self.master.X = vec[0:2].copy()
         self.slave.X = vec[2:4].copy()
         i = 4

@@ -2,7 +2,7 @@ import control
 import numpy as np
 import pytest
 from scipy.signal import cont2discrete, ss2tf
-from teleop.shared.models import DiscreteMech, MechParams, PlantParams, continuous_ss, double_integrator
+from teleop.shared.models import DiscreteMech, MechParams, PlantParams, continuous_ss
 from teleop.shared.poly import ss_to_poly
 
 TS = 0.05
@@ -38,11 +38,12 @@ def test_step_response_matches_python_control():
 
 
 def test_double_integrator_polynomials():
-    m = double_integrator(TS)
-    A, B = ss_to_poly(m.Ad, m.Bd, np.array([1.0, 0.0]))
+    Ad = np.array([[1.0, TS], [0.0, 1.0]])  # y'' = w (eq. (11)) sampled with a zero-order hold, exactly
+    Bd = np.array([[TS**2 / 2], [TS]])
+    A, B = ss_to_poly(Ad, Bd, np.array([1.0, 0.0]))
     np.testing.assert_allclose(A, [1.0, -2.0, 1.0], atol=1e-12)
     np.testing.assert_allclose(B, [TS**2 / 2, TS**2 / 2], atol=1e-15)
-    num, den = ss2tf(m.Ad, m.Bd, np.array([[1.0, 0.0]]), np.zeros((1, 1)))
+    num, den = ss2tf(Ad, Bd, np.array([[1.0, 0.0]]), np.zeros((1, 1)))
     # scipy gives num/den in powers of z: num = [0, b0, b1], den = [1, a1, a2]
     np.testing.assert_allclose(den, A, atol=1e-12)
     np.testing.assert_allclose(num[0][1:], B, atol=1e-15)

@@ -348,7 +348,11 @@ def test_clock_exchange_in_process() -> None:
         # Skewed fake server clock: the estimate must find +2.5 s within its bound.
         q2 = serve_clock(srv, key, clock=lambda: time.time() + 2.5)
         time.sleep(0.2)
-        shifted = ClockClient(cli, key, estimator=ClockEstimator(window=32)).sync(20, 0.005)
+        shifted = ClockEstimator(window=32)
+        skewed = ClockClient(cli, key, estimator=shifted)
+        for _ in range(20):
+            skewed.exchange()
+            time.sleep(0.005)
         q2.undeclare()
     assert len(ex) >= 38
     est = client.estimator
