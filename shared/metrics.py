@@ -1,11 +1,30 @@
-"""Tracking metrics of a run (offline or distributed), from recorded traces only."""
+"""Tracking metrics of a run (offline or distributed), from recorded traces only, and the summary
+statistics of a sequence (impairments, playout). Pure: no clock, no network."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import Any
+
 import numpy as np
 
+from .conceal import MasterPredictor
 from .models import PlantParams
-from .sim import MasterPredictor
+
+
+def summary_stats(values: Iterable[float]) -> dict[str, Any]:
+    """n, mean, min, median, p99, max of a sequence; the statistics are None when it is empty."""
+    x = np.asarray(list(values), dtype=float)
+    if x.size == 0:
+        return {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None}
+    return {
+        "n": int(x.size),
+        "mean": float(np.mean(x)),
+        "min": float(np.min(x)),
+        "median": float(np.median(x)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(np.max(x)),
+    }
 
 
 def rms(x: np.ndarray) -> float:

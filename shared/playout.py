@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -52,21 +51,6 @@ _MISSING = 1  # taken, nothing had arrived (lost so far)
 _LATE = 2  # taken, nothing had arrived, a copy arrived afterwards
 _SKIPPED = 3  # skipped, nothing arrived (yet)
 _SKIPPED_SEEN = 4  # skipped, a copy was there (discarded) or arrived afterwards
-
-
-def summary_stats(values: Iterable[float]) -> dict[str, Any]:
-    """n, mean, min, median, p99, max of a sequence; the statistics are None when it is empty."""
-    x = np.asarray(list(values), dtype=float)
-    if x.size == 0:
-        return {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None}
-    return {
-        "n": int(x.size),
-        "mean": float(np.mean(x)),
-        "min": float(np.min(x)),
-        "median": float(np.median(x)),
-        "p99": float(np.percentile(x, 99)),
-        "max": float(np.max(x)),
-    }
 
 
 class Stats:
@@ -104,7 +88,7 @@ class Stats:
         return np.concatenate([self._ring[self._i:], self._ring[: self._i]])
 
     def summary(self) -> dict[str, Any]:
-        """Like summary_stats, plus `window`: median and p99 cover the most recent `window` values."""
+        """Like metrics.summary_stats, plus `window`: median and p99 cover the most recent `window` values."""
         if self.n == 0:
             return {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None,
                     "window": self.window}

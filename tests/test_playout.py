@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from teleop.shared.metrics import summary_stats
 from teleop.shared.playout import (
     ACCEPTED,
     DUPLICATE,
@@ -19,7 +20,6 @@ from teleop.shared.playout import (
     Mailbox,
     Stats,
     Taken,
-    summary_stats,
 )
 from teleop.shared.protocol import MasterSample, SlaveSample, encode
 
