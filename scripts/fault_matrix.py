@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from teleop.shared.procs import stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
@@ -297,13 +298,8 @@ class HandRun:
         """Our own processes only, by pid: the roles still running, then the router."""
         for role in (*self.ROLES, "router"):
             p = self.procs.get(role)
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            if p is not None:
+                stop_process(p, 10)
         for f in self._logs:
             f.close()
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -23,6 +22,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from .procs import stop_process
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
@@ -95,13 +96,7 @@ def run_sessions(n: int, scenario: str, duration: float, folder: Path, extra: li
         router_cpu = _proc_cpu_s(router.pid)
     finally:
         for _, p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_process(p, 10)
         for f in logs:
             f.close()
     scen = replace(load(scenario), duration=duration)

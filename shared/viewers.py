@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from .procs import stop_process
+
 
 def _has_display() -> bool:
     if sys.platform in ("darwin", "win32"):
@@ -73,15 +75,7 @@ class Viewer:
     log: Path
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        import subprocess
-
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc, timeout_s)
 
 
 def _free_port(bind: str) -> int:

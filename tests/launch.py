@@ -5,11 +5,12 @@ processes started by hand, the operator leading the start), each behind an optio
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from teleop.shared.procs import stop_process
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
@@ -65,13 +66,7 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
                 f"--- {r}\n" + (parts / f"{r}.log").read_text()[-2000:] for r in roles))
     finally:
         for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_process(p, 10)
         for f in logs.values():
             f.close()
     scen = load(scenario)

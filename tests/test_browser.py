@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from teleop.shared.procs import stop_process
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS_SHOT = ROOT / "docs" / "figures" / "monitor-web.png"
@@ -60,8 +61,7 @@ def _xvfb():
             time.sleep(0.1)
         yield f":{n}"
     finally:
-        p.terminate()
-        p.wait(10)
+        stop_process(p, 10)
 
 
 class _Lines:
@@ -142,12 +142,7 @@ def test_web_viewer_in_chromium_gets_live_data(tmp_path: Path) -> None:
                     page.screenshot(path=str(shot))
                 browser.close()
         finally:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            stop_process(p, 30, signal.SIGINT)
     assert p.returncode in (0, 130), err.text()[-3000:]
     # the browser fetched the recording from the gRPC server itself
     print(f"the browser received {sum(bodies)} bytes of the gRPC stream in {len(bodies)} chunks")

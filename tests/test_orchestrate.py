@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from teleop.shared.orchestrate import EXIT_CRASHED
+from teleop.shared.procs import stop_process
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc, PR_SET_PDEATHSIG")
 
@@ -272,9 +273,7 @@ def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
             assert procs[key].wait(60) == 0, (parts / f"{key}.log").read_text()
     finally:
         for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-                p.wait(10)
+            stop_process(p, 10)
     c2 = json.loads((parts / "channel-2.json").read_text())
     assert c2["joined_late_s"] > 1.5 and any(e["kind"] == "joined_late" for e in c2["events"])
     for d in ("ms", "sm"):

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import rerun.blueprint as rrb
 from teleop.shared import rerun_log as rl
+from teleop.shared.procs import stop_process
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 
@@ -191,12 +192,7 @@ def test_two_streams_join_a_headless_collector(tmp_path: Path) -> None:
             _close(r)
         time.sleep(1.0)  # let the collector write what it received
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc, 10, signal.SIGINT)
     back = rl.read_scalars(out)
     assert back.recording_ids == {"joined"}
     np.testing.assert_array_equal(back["/positions/x_m"], 1.0 * k)

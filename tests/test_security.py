@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from teleop.shared.orchestrate import free_port
+from teleop.shared.procs import stop_process
 from teleop.shared.session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,12 +81,7 @@ def router(request: pytest.FixtureRequest, certs: Path) -> Iterator[str]:
             pytest.fail(f"zenohd exited: {p.stderr.read()[-2000:]}")
         yield ep
     finally:
-        p.terminate()
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+        stop_process(p, 10)
 
 
 def client_opts(certs: Path, ep: str, cert_role: str | None) -> SessionOptions:
