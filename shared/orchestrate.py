@@ -14,9 +14,9 @@ a link loss: reported as an event, the run goes on, and --restart-channel-after 
 start message is republished every REPUBLISH_S, so the new channel rejoins the running session).
 
 Exit codes: 0 done; 2 bad input, nothing started; 3 the router could not open; 4 a process failed or was not ready before the
-start, or the orchestrator itself failed (one line on stderr); 5 the operator or the slave died (or the run overran), partial summary; 6 the channel died and
-was not running again at the end, summary with the events; 128 + N stopped by signal N (130 Ctrl-C,
-143 SIGTERM, 129 SIGHUP), partial summary."""
+start, or the orchestrator itself failed (one line on stderr); 5 the operator or the slave died (or the run
+overran), partial summary; 6 the channel died and was not running again at the end, summary with the
+events; 128 + N stopped by signal N (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP), partial summary."""
 
 from __future__ import annotations
 
