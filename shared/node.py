@@ -136,6 +136,7 @@ class Node:
         self._ctl_seal = self.auth.bind(self.keys.name, b"", "ctl") if self.auth is not None else None
         self._tx_seal: Seal | None = None
         self.ctl_rejected: dict[str, int] = {}
+        self.status_unreadable = 0  # status messages (unsealed) the leader's wait_start could not read
         self._nonce = secrets.token_bytes(NONCE_LEN)  # used when this process leads the start
         self.out: Path | None = args.out
         self.runs_dir: Path | None = getattr(args, "runs_dir", None)
@@ -144,7 +145,6 @@ class Node:
         self.run_id: str | None = None
         self.stop = threading.Event()
         self.signalled = threading.Event()  # a stop signal (not the leader's stop message)
-        self.status_unreadable = 0  # status messages the leader could not read while waiting for readiness
         # the start's epoch in this host's clock (the slave sets one that uses its offset estimate)
         self.local_epoch: Callable[[float, str], float] = lambda epoch, leader: epoch
         self.start_d_sm: int | None = None  # a leading operator puts its playout delay in the start
@@ -289,7 +289,7 @@ class Node:
                     m = msgpack.unpackb(s.payload.to_bytes())
                     if m.get("state") == "ready":
                         ready.add(m.get("role"))
-                except Exception:  # noqa: BLE001 - a bad status never ends the wait; counted
+                except Exception:  # noqa: BLE001 - anyone may put there: counted, never raised into Zenoh
                     self.status_unreadable += 1
             sub = self.session.declare_subscriber(f"{self.keys.prefix}/status/*", on_status)
         try:
