@@ -13,8 +13,10 @@ from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Any
 
-from teleop.shared.impairments import Impairment, ImpairmentConfig, load_channel_config
-from teleop.shared.node import (
+from ..shared.core.impairments import Impairment, ImpairmentConfig, load_channel_config
+from ..shared.core.playout import MAX_FUTURE_S, Stats
+from ..shared.core.protocol import Decoder
+from ..shared.runtime.node import (
     ClockTracker,
     Node,
     SubscribedWorker,
@@ -22,8 +24,6 @@ from teleop.shared.node import (
     run_role,
     sample_publisher,
 )
-from teleop.shared.playout import MAX_FUTURE_S, Stats
-from teleop.shared.protocol import Decoder
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

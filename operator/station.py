@@ -10,7 +10,11 @@ import time
 
 import msgpack
 import numpy as np
-from teleop.shared.node import (
+
+from ..shared.core.protocol import MasterSample, SlaveSample, encode
+from ..shared.core.sim import MasterStation
+from ..shared.core.supervisor import HOLD, STATE_CODE, OperatorSide, OperatorTick
+from ..shared.runtime.node import (
     ClockTracker,
     Node,
     PlayoutWorker,
@@ -21,10 +25,7 @@ from teleop.shared.node import (
     sample_publisher,
     take_due,
 )
-from teleop.shared.protocol import MasterSample, SlaveSample, encode
-from teleop.shared.rt import Ticker
-from teleop.shared.sim import MasterStation
-from teleop.shared.supervisor import HOLD, STATE_CODE, OperatorSide, OperatorTick
+from ..shared.runtime.rt import Ticker
 
 
 class PeerEstimate:

@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from teleop.shared.procs import stop_process
+from teleop.shared.runtime.procs import stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
@@ -80,7 +80,7 @@ STEP_WINDOW = (-1, 3)  # ticks around the one that saw the step: where a burst o
 
 
 def supervisor_cfg() -> Any:
-    from teleop.shared.scenario import load
+    from teleop.shared.core.scenario import load
 
     return load(SCENARIO).supervisor
 
@@ -97,8 +97,8 @@ def unique_name(tag: str) -> str:
 @functools.cache
 def reference(duration: float) -> dict[str, float]:
     """The fault-free offline run of the same duration: max |u_s|, the envelope of x_s."""
-    from teleop.shared.scenario import load
-    from teleop.shared.sim import simulate
+    from teleop.shared.core.scenario import load
+    from teleop.shared.core.sim import simulate
 
     r = simulate(replace(load(SCENARIO), duration=duration), check=False, poles=False)
     t = r.traces
@@ -240,7 +240,7 @@ class HandRun:
 
     def __init__(self, out: Path, name: str, duration: float, prefix: dict[str, list[str]] | None = None,
                  extra: dict[str, list[str]] | None = None, channel: Path | None = None, seed: int = 1):
-        from teleop.shared.orchestrate import free_port
+        from teleop.shared.commands.orchestrate import free_port
 
         self.out, self.name, self.duration = out, name, duration
         self.parts = out / "parts"
@@ -259,7 +259,7 @@ class HandRun:
         common = ["--scenario", SCENARIO, "--name", name, "--out", str(self.parts), "--mode", "client",
                   "--connect", ep, "--recording-id", f"teleop-{name}", "--duration", str(duration)]
         if not any("--insecure" in x or "--sample-key" in x for x in extra.values()):
-            from teleop.shared.auth import keygen  # sealed, as a deployment: one key file for the run
+            from teleop.shared.core.auth import keygen  # sealed, as a deployment: one key file for the run
 
             key = self.parts / "sample.key"
             key.unlink(missing_ok=True)
@@ -304,8 +304,8 @@ class HandRun:
             f.close()
 
     def summarize(self) -> dict:
-        from teleop.shared.scenario import load
-        from teleop.shared.summary import assemble
+        from teleop.shared.commands.summary import assemble
+        from teleop.shared.core.scenario import load
 
         return assemble(self.out, replace(load(SCENARIO), duration=self.duration), f"teleop-{self.name}")
 
@@ -457,9 +457,9 @@ def same_inputs(parts: Path, duration: float) -> dict[str, int | None] | None:
     traces' `concealed` (the sample of that tick was not there). None without a seeded impairment
     config. Only when both are None must the same-faults difference be 0: a sample made late by a
     scheduling stall, or an outage edge that falls on a sample's stamp, is an input the model lacks."""
-    from teleop.shared.impairments import ImpairmentConfig
-    from teleop.shared.scenario import load
-    from teleop.shared.sim import simulate
+    from teleop.shared.core.impairments import ImpairmentConfig
+    from teleop.shared.core.scenario import load
+    from teleop.shared.core.sim import simulate
 
     ch = _load_json(parts / "channel.json")
     sl, op = _load_npz(parts / "slave.npz"), _load_npz(parts / "operator.npz")

@@ -1,4 +1,4 @@
-"""Apply one-line wrong-maths mutations to shared/dgpc.py, one at a time, and show that a test fails.
+"""Apply one-line wrong-maths mutations to shared/core/dgpc.py, one at a time, and show that a test fails.
 
     nice -n 10 .venv/bin/python scripts/mutations.py [--only NAME ...]
 
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DGPC = "shared/dgpc.py"
+DGPC = "shared/core/dgpc.py"
 T_MIN = "tests/test_dgpc.py::test_kopt_first_move_equals_numerical_minimiser"
 T_RTWD = "tests/test_dgpc.py::test_rtwd_form_gives_the_same_control_sequence"
 T_PL = "tests/test_placement.py"

@@ -4,7 +4,7 @@ true delay / design delay and true mass / model mass, both placements, paper-1 a
     nice -n 10 .venv/bin/python scripts/stability_map.py --out docs/figures [--jobs 2] [--decompose]
 
 --decompose also prints the table of docs/placement.md (which ingredient of the operator placement
-makes it fragile: shared/placement.py).
+makes it fragile: shared/core/placement.py).
 """
 
 from __future__ import annotations
@@ -22,14 +22,20 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import numpy as np
-from teleop.shared.placement import decomposition, filter_sweep, scenario_at, spectral_radius, variant_radius
-from teleop.shared.scenario import builtin
+from teleop.shared.core.placement import (
+    decomposition,
+    filter_sweep,
+    scenario_at,
+    spectral_radius,
+    variant_radius,
+)
+from teleop.shared.core.scenario import builtin
 
 # 0.25 steps, and one sample each way around 1 (the operator placement's stable band is that narrow)
 DELAY_RATIOS = np.array([0.5, 0.75, 0.95, 1.0, 1.05, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5])
 MASS_RATIOS = np.arange(0.5, 1.5001, 0.1)
 TUNINGS = ("paper-1", "paper-2")  # (5,10,6,0.25,1) and (5,10,6,1,1), both designed for h = 1 s
-# "operator-aligned": an experiment, not a product option (shared/placement.py, OperatorVariant): the
+# "operator-aligned": an experiment, not a product option (shared/core/placement.py, OperatorVariant): the
 # operator placement with e paired on the true round trip instead of the design's 2d
 PLACEMENTS = ("slave", "operator", "operator-aligned")
 

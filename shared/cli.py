@@ -12,7 +12,7 @@ from typing import NoReturn
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from .scenario import builtin
+    from .core.scenario import builtin
 
     for name, s in builtin().items():
         print(f"{name:20s} {s.description}")
@@ -20,13 +20,13 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from .frontdoor import scenario_for, warn
-    from .offline import run_to_dir
+    from .commands.offline import run_to_dir
+    from .runtime.frontdoor import scenario_for, warn
 
     scen, notes = scenario_for(args.scenario, args.duration, args.force_csv)  # the CSV's force, checked
     warn("sim", notes)
     if args.channel_config is not None:
-        from .impairments import load_channel_config
+        from .core.impairments import load_channel_config
 
         try:
             load_channel_config(args.channel_config, scen.delay_ms, scen.delay_sm)
@@ -54,8 +54,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from .scenario import load
-    from .tune import TuneGrid, main
+    from .commands.tune import TuneGrid, main
+    from .core.scenario import load
 
     d = TuneGrid()
     grid = TuneGrid(*(tuple(v) if v is not None else getattr(d, k) for k, v in (
@@ -70,14 +70,14 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import main as bench_main
+    from .commands.bench import main as bench_main
 
     return bench_main(args)
 
 
 def _cmd_summarize(args: argparse.Namespace) -> int:
-    from .frontdoor import scenario_for
-    from .summary import assemble, print_table
+    from .commands.summary import assemble, print_table
+    from .runtime.frontdoor import scenario_for
 
     parts = args.out / "parts"
     if args.session is not None:
@@ -103,8 +103,8 @@ def _cmd_summarize(args: argparse.Namespace) -> int:
 
 def _collect(args: argparse.Namespace, parts: Path) -> int:
     """--session NAME: fetch the run's results from the live processes into parts/."""
-    from .results import CollectError, collect
-    from .session import SessionError, SessionOptions, open_session
+    from .runtime.results import CollectError, collect
+    from .runtime.session import SessionError, SessionOptions, open_session
 
     try:
         session = open_session(SessionOptions.from_args(args), "summarize")
@@ -124,7 +124,7 @@ def _collect(args: argparse.Namespace, parts: Path) -> int:
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
-    from .auth import keygen
+    from .core.auth import keygen
 
     try:
         print(f"wrote {keygen(args.path)} (mode 0600): copy it to the operator and slave hosts only")
@@ -135,7 +135,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from .session import SessionError, SessionOptions, run_router
+    from .runtime.session import SessionError, SessionOptions, run_router
 
     opts = SessionOptions.from_args(args)
     if not opts.listen and opts.config_file is None:
@@ -159,7 +159,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .frontdoor import seconds
+    from .runtime.frontdoor import seconds
 
     p = Parser(prog="teleop", description="DGPC bilateral teleoperation over Zenoh")
     sub = p.add_subparsers(dest="cmd", required=True)  # subparsers are Parsers too
@@ -180,11 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-recording", action="store_true")
     s.set_defaults(func=_cmd_sim)
 
-    from teleop.channel import emulator
-    from teleop.operator import station
-    from teleop.slave import robot
-
-    from . import orchestrate
+    from ..channel import emulator
+    from ..operator import station
+    from ..slave import robot
+    from .commands import orchestrate
 
     for name, mod, text in (("operator", station, "the operator station (master device)"),
                             ("channel", emulator, "the network emulation"),
@@ -192,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=text)
         mod.add_arguments(s)
         s.set_defaults(func=mod.run)
-    from . import monitor
+    from .views import monitor
 
     s = sub.add_parser("monitor", help="the live view: subscribes to a session and logs it to Rerun "
                                        "(the only process that imports rerun)")
@@ -202,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     orchestrate.add_arguments(s)
     s.set_defaults(func=orchestrate.run)
     s = sub.add_parser("router", help="embedded Zenoh router (for hosts without zenohd)")
-    from .session import SessionOptions
+    from .runtime.session import SessionOptions
 
     SessionOptions.add_arguments(s)
     s.set_defaults(func=_cmd_router)

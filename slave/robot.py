@@ -1,5 +1,5 @@
 """`teleop slave`: the remote robot. Plays master samples out at a constant delay h, runs the
-DGPC at Ts on them under the supervisor (shared/supervisor.py: conceal, hold, resume), simulates the
+DGPC at Ts on them under the supervisor (shared/core/supervisor.py: conceal, hold, resume), simulates the
 slave robot and its environment (2)-(4), publishes slave samples."""
 
 from __future__ import annotations
@@ -10,7 +10,11 @@ import sys
 import time
 
 import numpy as np
-from teleop.shared.node import (
+
+from ..shared.core.protocol import MasterSample, SlaveSample, encode
+from ..shared.core.sim import SlavePlant, UnstableTuning, check_stability, make_slave_side
+from ..shared.core.supervisor import HOLD, STATE_CODE, SlaveTick
+from ..shared.runtime.node import (
     ClockTracker,
     Node,
     PlayoutWorker,
@@ -21,10 +25,7 @@ from teleop.shared.node import (
     sample_publisher,
     take_due,
 )
-from teleop.shared.protocol import MasterSample, SlaveSample, encode
-from teleop.shared.rt import Ticker
-from teleop.shared.sim import SlavePlant, UnstableTuning, check_stability, make_slave_side
-from teleop.shared.supervisor import HOLD, STATE_CODE, SlaveTick
+from ..shared.runtime.rt import Ticker
 
 EXIT_HELD = 5  # the run ended, but the slave held because the delay exceeded h (unless --allow-hold)
 
@@ -36,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from teleop.shared.scenario import load
+    from ..shared.core.scenario import load
 
     try:
         scen = load(args.scenario)

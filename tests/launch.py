@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from teleop.shared.procs import stop_process
+from teleop.shared.runtime.procs import stop_process
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
@@ -19,8 +19,8 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
               duration: float | None = None, prefix: dict[str, list[str]] | None = None,
               extra: dict[str, list[str]] | None = None, channel: bool = True,
               timeout: float = 150) -> dict:
-    from teleop.shared.scenario import load
-    from teleop.shared.summary import assemble
+    from teleop.shared.commands.summary import assemble
+    from teleop.shared.core.scenario import load
 
     prefix = prefix or {}
     extra = extra or {}
@@ -48,7 +48,7 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
         if not channel:
             common += ["--direct"]
         if not any("--insecure" in x or "--sample-key" in x for x in extra.values()):
-            from teleop.shared.auth import keygen  # sealed, as a deployment: one key file for the run
+            from teleop.shared.core.auth import keygen  # sealed, as a deployment: one key file for the run
 
             common += ["--sample-key", str(keygen(parts / "sample.key"))]
         roles = ["slave", "operator"] + (["channel"] if channel else [])

@@ -5,7 +5,7 @@ import os
 import stat
 
 import pytest
-from teleop.shared.auth import (
+from teleop.shared.core.auth import (
     BAD_MAC,
     ENV_KEY,
     HEADER_LEN,
@@ -17,7 +17,7 @@ from teleop.shared.auth import (
     keygen,
     peek,
 )
-from teleop.shared.protocol import Decoder, MasterSample, encode
+from teleop.shared.core.protocol import Decoder, MasterSample, encode
 
 KEY = bytes(range(32))
 NONCE = bytes(range(100, 116))

@@ -6,9 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from teleop.shared.bench_scaling import _digest, _scenario_toml, run_sessions
-from teleop.shared.scenario import builtin, load
-from teleop.shared.sim import check_stability
+from teleop.shared.commands.bench_scaling import _digest, _scenario_toml, run_sessions
+from teleop.shared.core.scenario import builtin, load
+from teleop.shared.core.sim import check_stability
 
 
 @pytest.mark.parametrize(("Ts", "tuning"), [(0.01, (25, 50, 30, 0.25 * 5**6)), (0.001, (250, 500, 300, 3.90625e9))])

@@ -1,5 +1,5 @@
 """teleop bench --solvers: the solvers a user would pick instead of the DGPC's closed form minimise the
-same cost (20) to the same first move, on the err vectors of real runs (shared/bench_solvers.py)."""
+same cost (20) to the same first move, on the err vectors of real runs (shared/commands/bench_solvers.py)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared import bench_solvers as bs
-from teleop.shared.dgpc import ActuatorLimits
-from teleop.shared.scenario import builtin
+from teleop.shared.commands import bench_solvers as bs
+from teleop.shared.core.dgpc import ActuatorLimits
+from teleop.shared.core.scenario import builtin
 
 
 def _trace(name: str, limits: ActuatorLimits | None = None, steps: int = 400, n: int = 36) -> bs.Trace:

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from teleop.shared.procs import stop_process
+from teleop.shared.runtime.procs import stop_process
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS_SHOT = ROOT / "docs" / "figures" / "monitor-web.png"
@@ -92,7 +92,7 @@ class _Lines:
 def test_web_viewer_in_chromium_gets_live_data(tmp_path: Path) -> None:
     chromium = _ensure_tools()
     from playwright.sync_api import sync_playwright
-    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.views.rerun_log import read_scalars
 
     out = tmp_path / "run"
     name = f"web{os.getpid()}"

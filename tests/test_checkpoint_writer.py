@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from teleop.shared.node import _CheckpointWriter
+from teleop.shared.runtime.node import _CheckpointWriter
 
 
 class SlowFiles:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop.shared.orchestrate import free_port
-from teleop.shared.session import SessionOptions, open_session, serve_clock
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.runtime.session import SessionOptions, open_session, serve_clock
 
 NAME = "clockstep"
 TS = 0.05
@@ -41,9 +41,9 @@ def _libfaketime() -> str | None:
 
 CHILD = """
 import json, sys, time
-from teleop.shared.node import ClockTracker
-from teleop.shared.rt import Ticker, request_realtime
-from teleop.shared.session import SessionOptions, open_session
+from teleop.shared.runtime.node import ClockTracker
+from teleop.shared.runtime.rt import Ticker, request_realtime
+from teleop.shared.runtime.session import SessionOptions, open_session
 ep, key, Ts, duration, rt = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
 with open_session(SessionOptions(mode="client", connect=[ep]), "slave", timeout_s=10) as s:
     realtime = request_realtime(lock_memory=False) if rt == "1" else {"requested": False}

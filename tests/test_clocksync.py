@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-from teleop.shared.clocksync import ClockEstimator, Exchange
+from teleop.shared.core.clocksync import ClockEstimator, Exchange
 
 T0 = 1.7e9  # realistic epoch times: checks float precision too
 OFFSET = 2.5

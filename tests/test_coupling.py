@@ -9,8 +9,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared.dgpc import DGPCDesign
-from teleop.shared.scenario import builtin
+from teleop.shared.core.dgpc import DGPCDesign
+from teleop.shared.core.scenario import builtin
 
 
 def _design(Hp: int, Hu: int, Ts: float, h: float, Hw: int = 5) -> DGPCDesign:

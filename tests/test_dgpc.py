@@ -6,10 +6,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from scipy.optimize import minimize
-from teleop.shared.dgpc import DGPC, DGPCConfig, DGPCDesign
-from teleop.shared.models import DiscreteMech, PlantParams
-from teleop.shared.scenario import builtin
-from teleop.shared.sim import Loop, UnstableTuning, check_stability
+from teleop.shared.core.dgpc import DGPC, DGPCConfig, DGPCDesign
+from teleop.shared.core.models import DiscreteMech, PlantParams
+from teleop.shared.core.scenario import builtin
+from teleop.shared.core.sim import Loop, UnstableTuning, check_stability
 
 
 def test_slave_prediction_matrices_equal_state_space():
@@ -249,7 +249,7 @@ def test_unstable_tuning_is_refused_with_a_clear_message():
     """The refusal's number is the growth rate of a long free run of the nominal loop (no eigenvalues)."""
     import re
 
-    from teleop.shared.placement import growth_rate
+    from teleop.shared.core.placement import growth_rate
 
     base = builtin()["paper-1"]
     bad = replace(base, dgpc=replace(base.dgpc, scaling="si", R=1.0))
@@ -266,8 +266,8 @@ def test_unstable_tuning_is_refused_with_a_clear_message():
 def test_notes_scaling_claims():
     """Notes section 3: SI scaling with R = 0.25 puts poles at |z| ~ 1, R = 1 is clearly unstable.
     Each radius is checked against a long run's growth rate, and the bounds are the notes' claims."""
-    from teleop.shared.placement import growth_rate
-    from teleop.shared.sim import closed_loop_poles
+    from teleop.shared.core.placement import growth_rate
+    from teleop.shared.core.sim import closed_loop_poles
 
     base = builtin()["paper-1"]
     si = replace(base, dgpc=replace(base.dgpc, scaling="si"))
@@ -290,8 +290,8 @@ def test_notes_scaling_claims():
 def test_h_zero_logs_the_master_itself():
     """h = 0: the master "now" is the sample itself (i = 0 of (26), F_0 = 1): x_m_pred = x_m exactly,
     on both paths."""
-    import teleop.shared.dgpc as dg
-    from teleop.shared.sim import simulate
+    import teleop.shared.core.dgpc as dg
+    from teleop.shared.core.sim import simulate
 
     s = builtin()["paper-1"]
     s = replace(s, duration=10.0, dgpc=replace(s.dgpc, h=0.0), delay_ms=0.0, delay_sm=0.0)

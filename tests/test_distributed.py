@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from teleop.shared.orchestrate import free_port
-from teleop.shared.protocol import SlaveSample, encode
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.core.protocol import SlaveSample, encode
 
 TIMEOUT = 150
 TS = 0.05  # the "fast" scenario's period: a sample not late arrived within h + Ts of its creation
@@ -179,9 +179,9 @@ def test_h_below_some_delays_late_samples_are_concealed(tmp_path):
 
 
 def test_recording_holds_all_three_processes_in_one_recording(tmp_path):
-    from teleop.shared.rerun_log import read_scalars
-    from teleop.shared.scenario import load
-    from teleop.shared.sim import simulate
+    from teleop.shared.core.scenario import load
+    from teleop.shared.core.sim import simulate
+    from teleop.shared.views.rerun_log import read_scalars
 
     s = run(tmp_path)
     rr = read_scalars(s["_out"] / "recording.rrd")
@@ -216,7 +216,7 @@ def test_slave_refuses_an_unstable_tuning(tmp_path):
 
 @pytest.mark.parametrize("body,msg", [("[xx]\n", "unknown table"), ("[ms]\ndelai_s = 1\n", "delai_s")])
 def test_channel_refuses_a_bad_config(tmp_path, body, msg):
-    from teleop.shared.impairments import load_channel_config as load_config
+    from teleop.shared.core.impairments import load_channel_config as load_config
 
     p = tmp_path / "c.toml"
     p.write_text(body)

@@ -4,7 +4,7 @@ real Zenoh on loopback, paper-1 shortened to 8-14 s with the faults placed early
 call; `pytest -s` prints each run's row of the matrix table.
 
 Bounds, each run: no crash of the survivors; max |u_s| <= 1.5 x the fault-free max of the same
-duration (teleop.shared.sim.simulate, 3.90 N for paper-1 from 12 s on); x_s within the fault-free
+duration (teleop.shared.core.sim.simulate, 3.90 N for paper-1 from 12 s on); x_s within the fault-free
 envelope +- 5 cm; hold entered within max_conceal + 1 = 4 periods of the last sample used; slave
 displacement while holding <= 1 cm after the braking phase (the first 2 s of a hold); no orphan
 process 2 s after the end; summary.json written; every sample accounted for.
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop.shared.orchestrate import EXIT_CRASHED, EXIT_HELD
+from teleop.shared.commands.orchestrate import EXIT_CRASHED, EXIT_HELD
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc, PR_SET_PDEATHSIG, pgrep")
 
@@ -276,7 +276,7 @@ def test_orchestrator_killed_children_gone_within_2_s_and_summarised_afterwards(
 # ---- 8: delay beyond h -------------------------------------------------------------------------
 
 def test_teleop_run_passes_allow_hold_to_the_slave():
-    from teleop.shared.orchestrate import _child_cmd, add_arguments
+    from teleop.shared.commands.orchestrate import _child_cmd, add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)

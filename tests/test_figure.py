@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop.shared.figure import make_figure
+from teleop.shared.views.figure import make_figure
 
 
 def _png_size(path: Path) -> tuple[int, int]:

@@ -8,11 +8,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared import dgpc, sim
-from teleop.shared import force_predict as fp
-from teleop.shared.forces import ForceProfile
-from teleop.shared.offline import metrics_of
-from teleop.shared.scenario import Scenario, builtin, from_toml
+from teleop.shared.commands.offline import metrics_of
+from teleop.shared.core import dgpc, sim
+from teleop.shared.core import force_predict as fp
+from teleop.shared.core.forces import ForceProfile
+from teleop.shared.core.scenario import Scenario, builtin, from_toml
 
 BASE = builtin()["paper-1"]
 LINEAR = fp.ForcePredictorConfig("linear", 0.5, 0.5)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from teleop.shared.cli import main
-from teleop.shared.frontdoor import LOCK, OutDir
+from teleop.shared.runtime.frontdoor import LOCK, OutDir
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from teleop.shared.auth import keygen
-from teleop.shared.impairments import Impairment, ImpairmentConfig
-from teleop.shared.playout import ACCEPTED, DUPLICATE, FUTURE_T_SEND, OLD_T_SEND, OUT_OF_WINDOW, Mailbox
-from teleop.shared.protocol import DecodeError, Decoder, MasterSample, decode, encode
+from teleop.shared.core.auth import keygen
+from teleop.shared.core.impairments import Impairment, ImpairmentConfig
+from teleop.shared.core.playout import ACCEPTED, DUPLICATE, FUTURE_T_SEND, OLD_T_SEND, OUT_OF_WINDOW, Mailbox
+from teleop.shared.core.protocol import DecodeError, Decoder, MasterSample, decode, encode
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -91,7 +91,7 @@ def test_decoder_check_order(payload, reason):
 
 
 def test_keyed_receivers_report_too_large_first_and_keyless_ones_check_the_envelope():
-    from teleop.shared.auth import SampleAuth
+    from teleop.shared.core.auth import SampleAuth
 
     seal = SampleAuth(bytes(32)).bind("s", bytes(16), "ms")
     keyed, keyless = Decoder(seal), Decoder()
@@ -290,8 +290,8 @@ def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
     holds through the loss. deploy/README.md.)"""
     import threading
 
-    from teleop.shared.orchestrate import free_port
-    from teleop.shared.session import SessionOptions, open_session
+    from teleop.shared.commands.orchestrate import free_port
+    from teleop.shared.runtime.session import SessionOptions, open_session
 
     certs = tmp_path / "certs"
     subprocess.run(["bash", str(DEPLOY / "certs" / "make-certs.sh"), str(certs)], check=True, capture_output=True)
@@ -335,8 +335,8 @@ def _node(role: str, auth):
     import threading
     import types as _t
 
-    from teleop.shared.node import Node
-    from teleop.shared.protocol import Keys
+    from teleop.shared.core.protocol import Keys
+    from teleop.shared.runtime.node import Node
 
     n = object.__new__(Node)
     n.role, n.auth, n.keys = role, auth, Keys("ctl")
@@ -348,9 +348,9 @@ def _node(role: str, auth):
 
 
 def test_control_messages_only_the_leaders_start_and_stop_are_obeyed():
-    from teleop.shared.auth import SampleAuth
-    from teleop.shared.node import _ctl_bytes
-    from teleop.shared.protocol import Keys
+    from teleop.shared.core.auth import SampleAuth
+    from teleop.shared.core.protocol import Keys
+    from teleop.shared.runtime.node import _ctl_bytes
 
     ring = SampleAuth(bytes(range(32)))
     keys = Keys("ctl")
@@ -385,9 +385,9 @@ def test_control_messages_only_the_leaders_start_and_stop_are_obeyed():
 def test_a_key_is_required_unless_insecure(tmp_path, monkeypatch):
     import argparse
 
-    from teleop.shared.auth import ENV_KEY
-    from teleop.shared.node import _sample_auth
-    from teleop.shared.orchestrate import add_arguments, check_inputs
+    from teleop.shared.commands.orchestrate import add_arguments, check_inputs
+    from teleop.shared.core.auth import ENV_KEY
+    from teleop.shared.runtime.node import _sample_auth
 
     monkeypatch.delenv(ENV_KEY, raising=False)
     ns = argparse.Namespace
@@ -408,7 +408,7 @@ def test_a_key_is_required_unless_insecure(tmp_path, monkeypatch):
 
 
 def test_bench_hostile_measures_refusals_that_really_are_refused():
-    from teleop.shared.bench_hostile import channel_costs, receiver_costs
+    from teleop.shared.commands.bench_hostile import channel_costs, receiver_costs
 
     r = receiver_costs(300)
     for name, v in r.items():

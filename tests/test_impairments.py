@@ -4,7 +4,7 @@ from statistics import NormalDist
 
 import numpy as np
 import pytest
-from teleop.shared.impairments import (
+from teleop.shared.core.impairments import (
     DuplicateConfig,
     Impairment,
     ImpairmentConfig,

@@ -17,12 +17,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared import dgpc as dgpc_mod
-from teleop.shared.dgpc import DGPC, ActuatorLimits, DGPCConfig, DGPCDesign, _Ring
-from teleop.shared.faultsweep import _gap_channel
-from teleop.shared.models import PlantParams
-from teleop.shared.scenario import builtin
-from teleop.shared.sim import simulate
+from teleop.shared.commands.faultsweep import _gap_channel
+from teleop.shared.core import dgpc as dgpc_mod
+from teleop.shared.core.dgpc import DGPC, ActuatorLimits, DGPCConfig, DGPCDesign, _Ring
+from teleop.shared.core.models import PlantParams
+from teleop.shared.core.scenario import builtin
+from teleop.shared.core.sim import simulate
 
 EPS = np.finfo(float).eps
 
@@ -179,7 +179,7 @@ def test_both_paths_against_exact_arithmetic(Ts, bound_fast, bound_ref):
     reference against the law in extended precision on the same registers, in command units."""
     if np.finfo(np.longdouble).eps > 1e-17:
         pytest.skip("no extended precision on this platform")
-    from teleop.shared.sim import Loop
+    from teleop.shared.core.sim import Loop
 
     p1 = builtin()["paper-1"]
     N = 800 if Ts == 0.05 else 4000
@@ -233,7 +233,7 @@ RUNS = {
 def _run(name: str, fast: bool, monkeypatch):
     spec = RUNS[name]
     if name == "paper-1-legacy":
-        from teleop.shared.supervisor import SupervisorConfig
+        from teleop.shared.core.supervisor import SupervisorConfig
 
         scen = replace(builtin()["paper-1"], supervisor=SupervisorConfig(enabled=False))
     else:
@@ -265,7 +265,7 @@ def test_whole_runs_fast_equals_reference(name, monkeypatch):
 def test_switching_paths_mid_run(monkeypatch):
     """The registers are the same object in both paths: half a run fast, half reference (and the
     other way round) is the all-reference run, to rounding."""
-    from teleop.shared.sim import Loop
+    from teleop.shared.core.sim import Loop
 
     scen = builtin()["paper-1"]
     F = scen.force(np.arange(scen.steps) * scen.Ts)
@@ -285,7 +285,7 @@ def test_switching_paths_mid_run(monkeypatch):
 
 
 def test_the_switch_selects_the_path(monkeypatch):
-    from teleop.shared.sim import Loop
+    from teleop.shared.core.sim import Loop
 
     scen = builtin()["paper-1"]
     for flag in (True, False):
@@ -333,7 +333,7 @@ def test_design_at_1khz_is_quick():
 
 
 def test_bench_step_timing_runs_and_checks_the_answers():
-    from teleop.shared.bench import _recorded_inputs, dgpc_step_timing
+    from teleop.shared.commands.bench import _recorded_inputs, dgpc_step_timing
 
     scen = replace(builtin()["paper-1"], duration=10.0)
     r = dgpc_step_timing(DESIGNS["paper-1"], _recorded_inputs(scen), repeat=1, limits=scen.limits)

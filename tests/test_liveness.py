@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from teleop.shared.liveness import PEER_BACK, PEER_LOST, PEER_SEEN, PeerStates, PeerWatch, alive_key
-from teleop.shared.orchestrate import free_port
-from teleop.shared.session import LEASE_MS, SessionOptions, open_session
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.runtime.liveness import PEER_BACK, PEER_LOST, PEER_SEEN, PeerStates, PeerWatch, alive_key
+from teleop.shared.runtime.session import LEASE_MS, SessionOptions, open_session
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -68,9 +68,9 @@ def test_sessions_we_open_have_the_short_lease(tmp_path: Path) -> None:
 HOLDER = """
 import json, sys, threading
 from pathlib import Path
-from teleop.shared.liveness import Liveness
-from teleop.shared.node import ROLES
-from teleop.shared.session import SessionOptions, open_session
+from teleop.shared.runtime.liveness import Liveness
+from teleop.shared.runtime.node import ROLES
+from teleop.shared.runtime.session import SessionOptions, open_session
 ep, name, role = sys.argv[1:4]
 kw = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {"mode": "client"}
 kw = {k: Path(v) if k in ("config_file", "tls_ca", "tls_cert", "tls_key") else v for k, v in kw.items()}
@@ -165,7 +165,7 @@ def test_node_holds_its_token_and_watches_the_others(router: str) -> None:
     """Node.__init__ declares teleop/<name>/alive/<role> and watches the other roles (Node.liveness)."""
     import argparse
 
-    from teleop.shared.node import Node, add_common_args
+    from teleop.shared.runtime.node import Node, add_common_args
 
     p = argparse.ArgumentParser()
     add_common_args(p, "slave")
@@ -198,7 +198,7 @@ def test_a_leading_node_counts_the_status_messages_it_cannot_read(router: str) -
     import argparse
 
     import msgpack
-    from teleop.shared.node import Node, add_common_args
+    from teleop.shared.runtime.node import Node, add_common_args
 
     p = argparse.ArgumentParser()
     add_common_args(p, "operator")

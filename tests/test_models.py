@@ -2,8 +2,8 @@ import control
 import numpy as np
 import pytest
 from scipy.signal import cont2discrete, ss2tf
-from teleop.shared.models import DiscreteMech, MechParams, PlantParams, continuous_ss
-from teleop.shared.poly import ss_to_poly
+from teleop.shared.core.models import DiscreteMech, MechParams, PlantParams, continuous_ss
+from teleop.shared.core.poly import ss_to_poly
 
 TS = 0.05
 

@@ -17,16 +17,16 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from teleop.shared.monitor_core import RAIL_Y, SceneScale, TrackingMatcher, scene_items, spring
-from teleop.shared.telemetry import FIELDS, TelemetryBuffer, TelemetryError, unpack
+from teleop.shared.runtime.telemetry import FIELDS, TelemetryBuffer, TelemetryError, unpack
+from teleop.shared.views.monitor_core import RAIL_Y, SceneScale, TrackingMatcher, scene_items, spring
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
 
 @pytest.mark.parametrize("module", ["teleop.operator.station", "teleop.slave.robot", "teleop.channel.emulator",
-                                    "teleop.shared.node", "teleop.shared.cli", "teleop.shared.orchestrate",
-                                    "teleop.shared.monitor"])
+                                    "teleop.shared.runtime.node", "teleop.shared.cli", "teleop.shared.commands.orchestrate",
+                                    "teleop.shared.views.monitor"])
 def test_control_processes_do_not_import_rerun(module: str) -> None:
     # the monitor module itself imports rerun only inside run(); cli imports every subcommand's module
     code = f"import sys, {module}; print('rerun' in sys.modules)"
@@ -58,7 +58,7 @@ def test_telemetry_round_trip_with_missing_keys_nan_and_numpy() -> None:
 
 
 def test_every_field_maps_to_a_known_entity() -> None:
-    from teleop.shared.rerun_log import ENTITIES
+    from teleop.shared.views.rerun_log import ENTITIES
 
     for role, fields in FIELDS.items():
         assert set(fields.values()) <= set(ENTITIES), role
@@ -155,7 +155,7 @@ def _entities(path: Path) -> dict[str, int]:
 
 
 def test_the_monitor_recording_holds_traces_tracking_scene_events(tmp_path: Path) -> None:
-    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.views.rerun_log import read_scalars
 
     ch = '[ms]\ndelay_s = 0.25\nloss = {kind = "bernoulli", p = 0.1}\noutages = [[2.0, 3.0]]\n[sm]\ndelay_s = 0.25\n'
     cfg = tmp_path / "ch.toml"
@@ -215,7 +215,7 @@ def test_an_unreachable_connect_is_reported_within_5_s_and_the_run_goes_on(tmp_p
 
 
 def test_a_dead_monitor_costs_the_run_nothing(tmp_path: Path) -> None:
-    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.views.rerun_log import read_scalars
 
     out = tmp_path / "out"
     p = subprocess.Popen(CLI + ["run", "--scenario", "fast", "--duration", "6", "--out", str(out), "--quiet",

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import zenoh
 from launch import run_roles
-from teleop.shared.orchestrate import free_port
-from teleop.shared.protocol import MasterSample, encode
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.core.protocol import MasterSample, encode
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -175,7 +175,7 @@ def test_mtls_acl_rogue_certificates_get_nothing_to_the_slave(tmp_path, certs):
     """viewer and slave certificates are stopped by the router's access control; a channel
     certificate may put on */rx, so its forgeries reach the slave, which refuses them because they
     carry no valid tag of the operator's and slave's sample key."""
-    from teleop.shared.auth import keygen
+    from teleop.shared.core.auth import keygen
 
     key = keygen(tmp_path / "sample.key")
     port = free_port()

@@ -9,10 +9,17 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared.metrics import tracking_metrics
-from teleop.shared.models import DiscreteMech
-from teleop.shared.scenario import builtin, load
-from teleop.shared.sim import DENSE_MAX, Loop, check_stability, closed_loop_matrix, leading_poles, simulate
+from teleop.shared.core.metrics import tracking_metrics
+from teleop.shared.core.models import DiscreteMech
+from teleop.shared.core.scenario import builtin, load
+from teleop.shared.core.sim import (
+    DENSE_MAX,
+    Loop,
+    check_stability,
+    closed_loop_matrix,
+    leading_poles,
+    simulate,
+)
 
 
 def _rho(p: np.ndarray) -> float:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop.shared.orchestrate import EXIT_CRASHED
-from teleop.shared.procs import stop_process
+from teleop.shared.commands.orchestrate import EXIT_CRASHED
+from teleop.shared.runtime.procs import stop_process
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc, PR_SET_PDEATHSIG")
 
@@ -116,7 +116,7 @@ def _assert_gone(kids: dict[str, int], name: str, within_s: float = 2.0, parts: 
 
 
 def _assert_recording_readable(out: Path):
-    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.views.rerun_log import read_scalars
 
     assert (out / "figure.png").read_bytes()[:4] == b"\x89PNG"
     rr = read_scalars(out / "recording.rrd")
@@ -214,8 +214,8 @@ def test_assemble_writes_what_it_can_when_parts_are_missing(tmp_path):
     import shutil
     from dataclasses import replace
 
-    from teleop.shared.scenario import load
-    from teleop.shared.summary import assemble
+    from teleop.shared.commands.summary import assemble
+    from teleop.shared.core.scenario import load
 
     run = Run(tmp_path, "miss", 6)
     run.wait_running(1.0)
@@ -238,7 +238,7 @@ def test_assemble_writes_what_it_can_when_parts_are_missing(tmp_path):
 def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
     """No orchestrator: router, slave, operator --lead, channel by hand; the channel is killed and a
     second one started by hand picks up the start the leading operator keeps republishing."""
-    from teleop.shared.orchestrate import free_port
+    from teleop.shared.commands.orchestrate import free_port
 
     port = free_port()
     name = f"hand{os.getpid()}"
@@ -246,7 +246,7 @@ def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
     parts.mkdir()
     common = ["--scenario", "paper-1", "--duration", "8", "--name", name, "--out", str(parts), "--mode", "client",
               "--connect", f"tcp/127.0.0.1:{port}", "--no-rerun"]
-    from teleop.shared.auth import keygen
+    from teleop.shared.core.auth import keygen
 
     common += ["--sample-key", str(keygen(parts / "sample.key"))]  # sealed; the channel ignores it
     procs: dict[str, subprocess.Popen] = {}
@@ -286,7 +286,7 @@ def test_the_status_callback_counts_what_it_cannot_read():
     import types
 
     import msgpack
-    from teleop.shared.orchestrate import Status
+    from teleop.shared.commands.orchestrate import Status
 
     st = Status()
     payloads = [b"\xc1", msgpack.packb([1, 2]), msgpack.packb({"role": [1]}),  # role unhashable
@@ -300,8 +300,8 @@ def test_the_status_callback_counts_what_it_cannot_read():
 
 
 def test_an_orchestrator_failure_is_one_line_and_an_exit_code(tmp_path, monkeypatch, capsys):
-    from teleop.shared import orchestrate
     from teleop.shared.cli import main
+    from teleop.shared.commands import orchestrate
 
     def fail(self):
         raise RuntimeError("the router went away\nwhile publishing")
@@ -331,8 +331,8 @@ def _fds_into(folder: Path) -> list[str]:
 def test_teleop_run_holds_no_descriptor_of_its_folder_while_and_after_it_runs(tmp_path, monkeypatch, capsys):
     """The children's logs are theirs: the orchestrator closes its copy once a child is spawned, and
     after the run nothing below --out is open (child logs, the folder's lock, results)."""
-    from teleop.shared import orchestrate
     from teleop.shared.cli import main
+    from teleop.shared.commands import orchestrate
 
     out = tmp_path / "out"
     during: list[list[str]] = []

@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from scipy.signal import cont2discrete
-from teleop.shared.dgpc import DGPCDesign
-from teleop.shared.placement import growth_rate, scenario_at, spectral_radius, variant_radius
-from teleop.shared.scenario import builtin
-from teleop.shared.sim import Loop, simulate
+from teleop.shared.core.dgpc import DGPCDesign
+from teleop.shared.core.placement import growth_rate, scenario_at, spectral_radius, variant_radius
+from teleop.shared.core.scenario import builtin
+from teleop.shared.core.sim import Loop, simulate
 
 
 def _as_operator(scen):
@@ -21,7 +21,7 @@ def _as_operator(scen):
 def test_placements_give_the_same_traces_on_the_nominal_loop(fast, monkeypatch):
     """Plant = model and delays = h: (9)-(10) reconstruct F_e exactly and e = 0 at every index, so
     the paper's placement must command exactly what the slave placement commands."""
-    import teleop.shared.dgpc as dg
+    import teleop.shared.core.dgpc as dg
 
     monkeypatch.setattr(dg, "FAST", fast)
     a = simulate(builtin()["paper-1"], poles=False).traces

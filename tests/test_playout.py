@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from teleop.shared.metrics import summary_stats
-from teleop.shared.playout import (
+from teleop.shared.core.metrics import summary_stats
+from teleop.shared.core.playout import (
     ACCEPTED,
     DUPLICATE,
     OUT_OF_WINDOW,
@@ -21,7 +21,7 @@ from teleop.shared.playout import (
     Stats,
     Taken,
 )
-from teleop.shared.protocol import MasterSample, SlaveSample, encode
+from teleop.shared.core.protocol import MasterSample, SlaveSample, encode
 
 TS = 0.05  # sender and consumer step [s]
 D = 20  # playout delay in steps
@@ -483,7 +483,7 @@ def test_channel_direction_puts_without_holding_its_lock():
 
 
 def test_playout_worker_type_checks_from_the_first_sample_and_takes_at_its_clock():
-    from teleop.shared.node import PlayoutWorker
+    from teleop.shared.runtime.node import PlayoutWorker
 
     now = [10.0]
     sess = FakeSession()
@@ -511,7 +511,7 @@ def test_playout_worker_type_checks_from_the_first_sample_and_takes_at_its_clock
 
 
 def test_summary_direction_from_worker_stats():
-    from teleop.shared.summary import _direction
+    from teleop.shared.commands.summary import _direction
 
     mb = Mailbox(start=1)
     for k in range(1, 11):

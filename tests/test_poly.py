@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-from teleop.shared.dgpc import DGPCConfig, DGPCDesign
-from teleop.shared.models import PlantParams
-from teleop.shared.poly import DELTA, padd, pmul, series_div, shift, solve_diophantine
+from teleop.shared.core.dgpc import DGPCConfig, DGPCDesign
+from teleop.shared.core.models import PlantParams
+from teleop.shared.core.poly import DELTA, padd, pmul, series_div, shift, solve_diophantine
 
 
 def test_gpc_textbook_vector():

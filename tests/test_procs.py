@@ -3,7 +3,7 @@ import subprocess
 import sys
 import time
 
-from teleop.shared.procs import stop_process
+from teleop.shared.runtime.procs import stop_process
 
 # the child says "ready" once its handlers are in place, then waits to be stopped
 CHILD = """

@@ -5,8 +5,8 @@ from collections import Counter
 import msgpack
 import numpy as np
 import pytest
-from teleop.shared import protocol as P
-from teleop.shared.protocol import (
+from teleop.shared.core import protocol as P
+from teleop.shared.core.protocol import (
     SCHEMA_VERSION,
     DecodeError,
     Decoder,

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.blueprint as rrb
-from teleop.shared import rerun_log as rl
-from teleop.shared.procs import stop_process
+from teleop.shared.runtime.procs import stop_process
+from teleop.shared.views import rerun_log as rl
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from teleop.shared.auth import keygen
-from teleop.shared.repeat import child_argv
-from teleop.shared.results import (
+from teleop.shared.core.auth import keygen
+from teleop.shared.runtime.repeat import child_argv
+from teleop.shared.runtime.results import (
     RUN_ID_RE,
     ResultsServer,
     choose_run,
@@ -105,7 +105,7 @@ def test_a_start_under_way_or_of_a_skipped_run_is_refused() -> None:
     """The slave never joins a run that began more than UNDER_WAY_S ago, nor one --skip-run names;
     a start just published (0.5 s ahead) is taken."""
     from teleop.shared.cli import build_parser
-    from teleop.shared.node import UNDER_WAY_S, Node
+    from teleop.shared.runtime.node import UNDER_WAY_S, Node
 
     ep_skip = time.time() + 0.5
     skipped = run_id(ep_skip, b"")

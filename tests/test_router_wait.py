@@ -8,8 +8,8 @@ import threading
 import time
 
 import pytest
-from teleop.shared.orchestrate import free_port
-from teleop.shared.session import SessionError, SessionOptions, open_session
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.runtime.session import SessionError, SessionOptions, open_session
 
 
 def test_client_waits_for_a_router_that_starts_later() -> None:

@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from teleop.shared.rt import PeriodStats, Ticker, WallWatch, describe_realtime, request_realtime
+from teleop.shared.runtime.rt import PeriodStats, Ticker, WallWatch, describe_realtime, request_realtime
 
 
 class FakeClock:
@@ -168,7 +168,7 @@ def test_realtime_description_when_refused():
 
 REALTIME_CHILD = """
 import json, os, resource, sys, threading
-from teleop.shared.rt import request_realtime
+from teleop.shared.runtime.rt import request_realtime
 r = request_realtime(int(sys.argv[1]), threads=sys.argv[2])
 others = [int(t) for t in os.listdir("/proc/self/task") if int(t) != threading.get_native_id()]
 pol = os.sched_getscheduler(0)
@@ -225,7 +225,7 @@ def test_request_realtime_never_raises_unprivileged():
         r = request_realtime()
         assert r["requested"] and "\n" not in r["description"]
         return
-    code = "import json; from teleop.shared.rt import request_realtime; print(json.dumps(request_realtime()))"
+    code = "import json; from teleop.shared.runtime.rt import request_realtime; print(json.dumps(request_realtime()))"
     p = subprocess.run(["setpriv", "--inh-caps=-all", "--bounding-set=-all", "--", "sh", "-c",
                         'ulimit -r 0; ulimit -l 64; exec "$0" -c "$1"', sys.executable, code],
                        capture_output=True, text=True, timeout=60, check=True)

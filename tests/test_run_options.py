@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from teleop.shared import orchestrate
+from teleop.shared.commands import orchestrate
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -33,9 +33,9 @@ def test_no_realtime_unless_asked() -> None:
 def test_control_samples_travel_at_real_time_priority_and_block() -> None:
     import threading
 
-    from teleop.shared.node import sample_publisher
-    from teleop.shared.orchestrate import free_port
-    from teleop.shared.session import SessionOptions, open_session
+    from teleop.shared.commands.orchestrate import free_port
+    from teleop.shared.runtime.node import sample_publisher
+    from teleop.shared.runtime.session import SessionOptions, open_session
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     got: list = []

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from teleop.shared.orchestrate import free_port
-from teleop.shared.procs import stop_process
-from teleop.shared.session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.runtime.procs import stop_process
+from teleop.shared.runtime.session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -266,7 +266,7 @@ def test_clock_queries_through_acl(certs: Path, router: str) -> None:
 NETNS_SLAVE = """
 import json, sys, time
 from pathlib import Path
-from teleop.shared.session import SessionOptions, open_session, serve_clock
+from teleop.shared.runtime.session import SessionOptions, open_session, serve_clock
 c = Path(sys.argv[1]); ep = sys.argv[2]
 opts = SessionOptions(config_file=Path(sys.argv[3]), connect=[ep], tls_ca=c / "ca.pem",
                       tls_cert=c / "slave.pem", tls_key=c / "slave-key.pem")
@@ -287,7 +287,7 @@ print(json.dumps(counts), flush=True)
 NETNS_PUT = """
 import json, sys, time
 from pathlib import Path
-from teleop.shared.session import ClockClient, SessionError, SessionOptions, open_session
+from teleop.shared.runtime.session import ClockClient, SessionError, SessionOptions, open_session
 c = Path(sys.argv[1]); ep = sys.argv[2]; role = sys.argv[3]; n = int(sys.argv[4])
 if role == "nocert":
     try:
@@ -340,7 +340,7 @@ def test_netns_router_and_clients(tmp_path: Path) -> None:
     ep = f"tls/{harness.ROUTER_IP}:7447"
     py = sys.executable
     router_code = (
-        "import sys; from pathlib import Path; from teleop.shared.session import SessionOptions, run_router; "
+        "import sys; from pathlib import Path; from teleop.shared.runtime.session import SessionOptions, run_router; "
         "c = Path(sys.argv[1]); raise SystemExit(run_router(SessionOptions(config_file=Path(sys.argv[3]), "
         "listen=[sys.argv[2]], tls_ca=c / 'ca.pem', tls_cert=c / 'router.pem', tls_key=c / 'router-key.pem')))"
     )

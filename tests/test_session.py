@@ -14,9 +14,9 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from teleop.shared.clocksync import ClockEstimator
-from teleop.shared.orchestrate import free_port
-from teleop.shared.session import (
+from teleop.shared.commands.orchestrate import free_port
+from teleop.shared.core.clocksync import ClockEstimator
+from teleop.shared.runtime.session import (
     ClockClient,
     SessionError,
     SessionOptions,
@@ -312,7 +312,7 @@ def test_run_router_thread_stops_and_routes() -> None:
 def test_run_router_process_exits_on_signal(sig: signal.Signals) -> None:
     port = free_port()
     code = textwrap.dedent(f"""
-        from teleop.shared.session import SessionOptions, run_router
+        from teleop.shared.runtime.session import SessionOptions, run_router
         raise SystemExit(run_router(SessionOptions(listen=["tcp/127.0.0.1:{port}"])))
     """)
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -384,7 +384,7 @@ def test_clock_exchange_two_processes() -> None:
     key = "teleop/t/clock/slave"
     code = textwrap.dedent(f"""
         import sys, time
-        from teleop.shared.session import SessionOptions, open_session, serve_clock
+        from teleop.shared.runtime.session import SessionOptions, open_session, serve_clock
         with open_session(SessionOptions(listen=["tcp/127.0.0.1:{port}"]), "slave") as s:
             q = serve_clock(s, "{key}")
             print("ready", flush=True)

@@ -6,10 +6,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared.metrics import prediction_floor
-from teleop.shared.offline import metrics_of
-from teleop.shared.scenario import builtin, from_toml, load
-from teleop.shared.sim import Loop, closed_loop_matrix, simulate
+from teleop.shared.commands.offline import metrics_of
+from teleop.shared.core.metrics import prediction_floor
+from teleop.shared.core.scenario import builtin, from_toml, load
+from teleop.shared.core.sim import Loop, closed_loop_matrix, simulate
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_bad_scenarios_are_refused(tmp_path, body, msg):
 
 
 def test_bad_force_csv(tmp_path):
-    from teleop.shared.forces import ForceProfile
+    from teleop.shared.core.forces import ForceProfile
 
     p = tmp_path / "f.csv"
     p.write_text("time,force\n0,1\n")
@@ -177,7 +177,7 @@ def test_bad_force_csv(tmp_path):
 
 def test_cli_sim_writes_metrics_figure_and_recording(tmp_path):
     from teleop.shared.cli import main
-    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.views.rerun_log import read_scalars
 
     out = tmp_path / "o"
     assert main(["sim", "--scenario", "fast", "--out", str(out)]) == 0

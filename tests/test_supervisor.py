@@ -7,16 +7,16 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared.conceal import MasterConcealer
-from teleop.shared.dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign
-from teleop.shared.faultsweep import _gap_channel
-from teleop.shared.impairments import Impairment, ImpairmentConfig, LossConfig
-from teleop.shared.link import ImpairedLink
-from teleop.shared.metrics import rms
-from teleop.shared.models import DiscreteMech, environment_force
-from teleop.shared.scenario import builtin, from_toml
-from teleop.shared.sim import SlavePlant, closed_loop_matrix, closed_loop_poles, simulate
-from teleop.shared.supervisor import (
+from teleop.shared.commands.faultsweep import _gap_channel
+from teleop.shared.core.conceal import MasterConcealer
+from teleop.shared.core.dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign
+from teleop.shared.core.impairments import Impairment, ImpairmentConfig, LossConfig
+from teleop.shared.core.link import ImpairedLink
+from teleop.shared.core.metrics import rms
+from teleop.shared.core.models import DiscreteMech, environment_force
+from teleop.shared.core.scenario import builtin, from_toml
+from teleop.shared.core.sim import SlavePlant, closed_loop_matrix, closed_loop_poles, simulate
+from teleop.shared.core.supervisor import (
     CONCEALING,
     HOLD,
     RESUMING,

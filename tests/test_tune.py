@@ -1,6 +1,6 @@
 """`teleop tune`: the batched closed loop against the simulator it stands in for.
 
-Every number of a tune row comes from shared/tune.py's own construction (gain rows over a reduced
+Every number of a tune row comes from shared/commands/tune.py's own construction (gain rows over a reduced
 state, a numpy recursion over the batch); here each is checked against the independent path:
 `simulate()` (the Loop of supervisor, concealment, DGPC and plants, step by step), the poles of the
 full loop by probing (`sim.closed_loop_poles`) and `metrics.prediction_floor`.
@@ -14,10 +14,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.shared import cli, metrics, sim, tune
-from teleop.shared.dgpc import NO_LIMITS
-from teleop.shared.offline import metrics_of
-from teleop.shared.scenario import builtin
+from teleop.shared import cli
+from teleop.shared.commands import tune
+from teleop.shared.commands.offline import metrics_of
+from teleop.shared.core import metrics, sim
+from teleop.shared.core.dgpc import NO_LIMITS
+from teleop.shared.core.scenario import builtin
 
 BASE = builtin()["paper-1"]
 

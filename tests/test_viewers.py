@@ -8,7 +8,7 @@ import socket
 import time
 from pathlib import Path
 
-from teleop.shared.viewers import start_viewer
+from teleop.shared.views.viewers import start_viewer
 
 
 def _procs_with(arg: str) -> list[int]:

@@ -20,7 +20,7 @@ from typing import Any
 
 import zenoh
 
-from .protocol import Keys
+from ..core.protocol import Keys
 
 PEER_SEEN = "peer_seen"  # first sighting (also the ones already up when the watch starts)
 PEER_LOST = "peer_lost"

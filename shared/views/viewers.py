@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from .procs import stop_process
+from ..runtime.procs import stop_process
 
 
 def _has_display() -> bool:

@@ -15,8 +15,8 @@ import time
 import types
 from typing import Any
 
-from .auth import SampleAuth
-from .protocol import MasterSample, SlaveSample, encode
+from ..core.auth import SampleAuth
+from ..core.protocol import MasterSample, SlaveSample, encode
 
 NONCE = bytes(range(16))
 
@@ -47,7 +47,7 @@ def _per_call_us(fn: Any, items: list, batches: int = 7) -> dict:
 
 def receiver_costs(n: int = 5000) -> dict:
     """The slave's callback (operator's is the same code) per arrival, by outcome."""
-    from .node import PlayoutWorker
+    from ..runtime.node import PlayoutWorker
 
     ring = SampleAuth(bytes(range(32)))
     seal = ring.bind("bench", NONCE, "ms")
@@ -102,16 +102,15 @@ def receiver_costs(n: int = 5000) -> dict:
 def channel_costs(n: int = 20_000) -> dict:
     """The channel's callback under a flood of valid-looking samples: with t_send 1000 s ahead
     (refused, `future_t_send`), and with plausible t_send (held until their release: the heap, its cap)."""
-    from teleop.channel.emulator import Direction
-
-    from .impairments import ImpairmentConfig
+    from ...channel.emulator import Direction
+    from ..core.impairments import ImpairmentConfig
 
     sess = _Session()
     node = types.SimpleNamespace(scen=types.SimpleNamespace(Ts=0.05), session=sess,
                                  keys=types.SimpleNamespace(clock=lambda role: f"clock/{role}"))
     out: dict[str, Any] = {}
     orig_start, orig_tracker = Direction._start, None
-    import teleop.channel.emulator as em
+    from ...channel import emulator as em
 
     orig_tracker = em.ClockTracker
     em.ClockTracker = lambda *a, **k: types.SimpleNamespace(close=lambda: None)  # no clock service here

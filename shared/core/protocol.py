@@ -314,7 +314,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Sample:
 class Decoder:
     """Counting wrapper around decode() for the processes: never raises, returns None on reject.
 
-    With `auth` (shared/auth.py: a Seal bound to the run, or an unbound SampleAuth that refuses
+    With `auth` (shared/core/auth.py: a Seal bound to the run, or an unbound SampleAuth that refuses
     everything) only sealed samples with a valid tag are accepted (rejects: `unsigned`, `bad_mac`);
     without it an envelope is skipped unverified (the channel, and --insecure receivers).
     A message longer than MAX_PAYLOAD_BYTES + the 44-byte envelope header is `too_large` first,

@@ -1,6 +1,6 @@
 """What the three processes share: CLI options, the Zenoh session, the start handshake, status
 messages, the playout worker, clock tracking, telemetry for the monitor, and the per-process result
-files. No Rerun here: `teleop monitor` (shared/monitor.py) is the only process that imports it.
+files. No Rerun here: `teleop monitor` (shared/views/monitor.py) is the only process that imports it.
 Thin wiring only; the logic lives in the pure core."""
 
 from __future__ import annotations
@@ -23,17 +23,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .auth import NONCE_LEN, AuthError, SampleAuth, Seal, is_sealed, peek
-from .clocksync import ClockEstimator
-from .forces import ForceProfile
+from ..core.auth import NONCE_LEN, AuthError, SampleAuth, Seal, is_sealed, peek
+from ..core.clocksync import ClockEstimator
+from ..core.forces import ForceProfile
+from ..core.playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
+from ..core.protocol import Decoder, Keys
+from ..core.scenario import Scenario, load
 from .frontdoor import seconds
 from .liveness import Liveness
-from .playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
-from .protocol import Decoder, Keys
 from .results import ResultsServer, open_run_folder, run_id
 from .rt import WallWatch, add_rt_args, realtime_from_args, wall_minus_monotonic
 from .rt import sleep as rt_sleep
-from .scenario import Scenario, load
 from .session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 from .telemetry import TelemetryPublisher, telemetry_key
 
@@ -103,7 +103,7 @@ class Start:
     epoch: float      # in the leader's clock (operator's clock when it leads)
     steps: int
     leader: str
-    nonce: bytes = b""  # the run's nonce: bound into every sample's tag (shared/auth.py)
+    nonce: bytes = b""  # the run's nonce: bound into every sample's tag (shared/core/auth.py)
     sealed: bool = False
     # the operator's playout delay in samples (its --playout-h), which the slave's concealment and
     # master prediction need (F_e as felt at the master); None: the scenario's delay_sm
@@ -372,7 +372,7 @@ class Node:
         self.signalled.wait(s)
 
     def open_telemetry(self) -> None:
-        """The telemetry publisher (shared/telemetry.py): one message about every 50 ms whatever Ts."""
+        """The telemetry publisher (shared/runtime/telemetry.py): one message about every 50 ms whatever Ts."""
         if self.args.no_telemetry:
             return
         self.telem = TelemetryPublisher(self.session, telemetry_key(self.keys.prefix, self.role), self.role,
@@ -703,7 +703,7 @@ class SubscribedWorker:
 
 class PlayoutWorker:
     """Subscribes to a sample stream, decodes (counting rejects), type-checks and pushes every
-    sample into a step-indexed Mailbox (shared/playout.py); the consumer's tick takes k = n - d.
+    sample into a step-indexed Mailbox (shared/core/playout.py); the consumer's tick takes k = n - d.
     No thread of its own: the Zenoh callback and take() share one lock, and both stamp their time
     inside it, so "arrived after the tick" and "not there at the take" are the same event."""
 

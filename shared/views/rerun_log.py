@@ -1,6 +1,6 @@
-"""Rerun logging of the monitor (`teleop monitor`, shared/monitor.py) and the offline simulator.
+"""Rerun logging of the monitor (`teleop monitor`, shared/views/monitor.py) and the offline simulator.
 
-The control processes never import this module: they publish telemetry (shared/telemetry.py) and
+The control processes never import this module: they publish telemetry (shared/runtime/telemetry.py) and
 the monitor, the one process that imports rerun, logs it into ONE recording. Entity paths,
 timelines, styles and the blueprint are fixed here so a live run and ``teleop sim`` write the same
 traces. Viewers (native, web hub) run as child processes with their log in a file

@@ -10,9 +10,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from .dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign
-from .scenario import builtin
-from .sim import Loop, simulate
+from ..core.dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign
+from ..core.scenario import builtin
+from ..core.sim import Loop, simulate
 
 
 def _best(fn, repeat: int) -> tuple[float, float]:

@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from .procs import stop_process
+from ..runtime.procs import stop_process
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
@@ -52,9 +52,9 @@ def _proc_cpu_s(pid: int) -> float | None:
 def run_sessions(n: int, scenario: str, duration: float, folder: Path, extra: list[str] | None = None,
                  timeout: float = 300.0) -> dict[str, Any]:
     """n sessions of `scenario` on one router; one dict per session from its summary."""
-    from .auth import keygen
+    from ..core.auth import keygen
+    from ..core.scenario import load
     from .orchestrate import free_port
-    from .scenario import load
     from .summary import assemble
 
     ep = f"tcp/127.0.0.1:{free_port()}"

@@ -40,9 +40,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import optimize, sparse
 
-from .dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign
-from .scenario import Scenario, builtin
-from .sim import Loop
+from ..core.dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign
+from ..core.scenario import Scenario, builtin
+from ..core.sim import Loop
 
 OSQP_EPS = 1e-9        # eps_abs = eps_rel
 SCIPY_GTOL = 1e-10     # BFGS and L-BFGS-B: |gradient|_inf <= SCIPY_GTOL |q|_inf (ScipySolver)
@@ -458,7 +458,7 @@ def run(max_solver_steps: int | None = None, repeat: int = 5, only: str | None =
 
     blas = blas_threads(1)
     out = {"what": "one DGPC step vs cost (20) minimised each step by OSQP and scipy.optimize.minimize on the "
-                   "same err vectors of a run (shared/bench_solvers.py docstring); times per step in us, "
+                   "same err vectors of a run (shared/commands/bench_solvers.py docstring); times per step in us, "
                    "each step timed alone; ratio = solver / DGPC.step (the DGPC step includes the free "
                    "responses, the solver's time does not)",
            "versions": {"osqp": osqp.__version__, "scipy": scipy.__version__, "numpy": np.__version__},

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .force_predict import floor_metrics
-from .metrics import tracking_metrics
-from .scenario import Scenario
-from .sim import simulate
+from ..core.force_predict import floor_metrics
+from ..core.metrics import tracking_metrics
+from ..core.scenario import Scenario
+from ..core.sim import simulate
 
 
 def _direction(rx: dict, sent_by_sender: int, d: int, steps_rx: int, channel: dict | None,
@@ -62,7 +62,7 @@ def _direction(rx: dict, sent_by_sender: int, d: int, steps_rx: int, channel: di
 def _same_faults(ref: Scenario, chs: list[dict]) -> object:
     """simulate() with the impairments the channel applied (one uninterrupted instance only: a
     restarted channel draws fresh random streams), or None when there were none to apply."""
-    from .impairments import ImpairmentConfig
+    from ..core.impairments import ImpairmentConfig
 
     if len(chs) != 1 or "config" not in chs[0] or "seed" not in chs[0]:
         return None
@@ -189,7 +189,7 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     if "x_m" in fig and "x_s" in fig:
         fig["error"] = fig["x_s"] - fig["x_m"]
     try:
-        from .figure import make_figure
+        from ..views.figure import make_figure
 
         make_figure(np.arange(n_fig) * Ts, fig, out / "figure.png",
                     title=f"{scen.name}: distributed run over Zenoh" + (" (partial)" if summary["partial"] else ""),
@@ -346,7 +346,7 @@ def _recording(out: Path, parts: Path, rid: str, top: dict | None, tsl: dict | N
     tracking error where both ends are there; no scene, no telemetry-only traces). Returns (source, missing)."""
     mon = parts / "monitor.rrd"
     if mon.exists() and mon.stat().st_size > 0:
-        from .rerun_log import read_scalars
+        from ..views.rerun_log import read_scalars
 
         with contextlib.suppress(Exception):  # unreadable: rebuilt below
             got = read_scalars(mon)
@@ -360,7 +360,7 @@ def _recording(out: Path, parts: Path, rid: str, top: dict | None, tsl: dict | N
     sides = [t for t in (top, tsl) if t is not None]
     if not sides:
         return "none", ["recording.rrd (no monitor recording and no traces)"]
-    from .rerun_log import open_recording, write_traces
+    from ..views.rerun_log import open_recording, write_traces
 
     rec = open_recording(rid, save=out / "recording.rrd", role="post")
     for t in sides:

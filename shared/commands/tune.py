@@ -45,10 +45,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .dgpc import DGPCDesign
-from .forces import ForceProfile
-from .models import DiscreteMech
-from .scenario import Scenario
+from ..core.dgpc import DGPCDesign
+from ..core.forces import ForceProfile
+from ..core.models import DiscreteMech
+from ..core.scenario import Scenario
 
 PAPER_TUNINGS = {"paper-1": (5, 10, 6, 0.25), "paper-2": (5, 10, 6, 1.0)}  # (Hw, Hp, Hu, R), Q = 1
 
@@ -466,7 +466,7 @@ def heatmap(res: TuneResult, path: Path, pairs: list[tuple[int, int]]) -> None:
     from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
 
-    from .figure import _STYLE
+    from ..views.figure import _STYLE
 
     Rs, Hps = sorted(res.grid.R), sorted(res.grid.Hp)
     b = best(res.rows)

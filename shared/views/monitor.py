@@ -3,7 +3,7 @@ publish, one node visualises).
 
 It subscribes, by exact key (access control does not deliver wildcards reliably), to the session's
 samples (ms/tx, sm/tx and, with a channel, ms/rx, sm/rx), to each role's telemetry
-(`teleop/<name>/telemetry/<role>`, shared/telemetry.py) and to the status messages, and logs it all
+(`teleop/<name>/telemetry/<role>`, shared/runtime/telemetry.py) and to the status messages, and logs it all
 into one Rerun recording: the same traces the processes used to log, the live tracking error
 (x_s(k) - x_m(k) matched by step index, the prediction error and the RMS so far), a spatial scene,
 the scenario, the events and the final metrics. Sinks: ``--save FILE.rrd``, ``--viewer`` (native,
@@ -34,11 +34,11 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .frontdoor import seconds
+from ..core.protocol import Decoder, Keys, MasterSample, SlaveSample
+from ..runtime.frontdoor import seconds
+from ..runtime.session import SessionError, SessionOptions, open_session
+from ..runtime.telemetry import FIELDS, TelemetryError, telemetry_key, unpack
 from .monitor_core import SceneScale, TrackingMatcher, metrics_markdown, scenario_markdown, scene_items
-from .protocol import Decoder, Keys, MasterSample, SlaveSample
-from .session import SessionError, SessionOptions, open_session
-from .telemetry import FIELDS, TelemetryError, telemetry_key, unpack
 
 CYCLE_S = 0.1      # how often the queue is drained
 SEND_EVERY = 10    # cycles per send (1 s): fewer, larger chunks (a software-rendered web viewer ingests per chunk)
@@ -284,7 +284,7 @@ class Monitor:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .scenario import load
+    from ..core.scenario import load
 
     try:
         scen = load(args.scenario)
@@ -406,7 +406,7 @@ def _vs_sim(scen: Any, x_s: dict[int, float]) -> float | None:
     n = len(x_s)
     if n < 2 or max(x_s) != n - 1 or n > 200_000:
         return None
-    from .sim import simulate
+    from ..core.sim import simulate
 
     try:
         from dataclasses import replace

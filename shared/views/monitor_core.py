@@ -1,5 +1,5 @@
 """The monitor's pure parts: live tracking error by step index, the spatial scene's geometry and
-the text panels. No Rerun, no sockets, no clock (shared/monitor.py wires them).
+the text panels. No Rerun, no sockets, no clock (shared/views/monitor.py wires them).
 
 Step alignment (docs/protocol.md): sample k carries the sender's state after step k-1, which is
 index k of the processes' traces; the operator's telemetry row n carries x_m at trace index n, the

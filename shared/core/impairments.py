@@ -16,7 +16,8 @@ from statistics import NormalDist
 from typing import Any
 
 import numpy as np
-from teleop.shared.metrics import summary_stats
+
+from .metrics import summary_stats
 
 JITTER_KINDS = ("none", "uniform", "normal", "pareto")
 LOSS_KINDS = ("none", "bernoulli", "gilbert_elliott")

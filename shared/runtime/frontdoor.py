@@ -16,8 +16,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from .forces import ForceProfile
-from .scenario import Scenario, load
+from ..core.forces import ForceProfile
+from ..core.scenario import Scenario, load
 
 LOCK = ".teleop-run.lock"  # held (flock) by the `teleop run` writing into the folder
 RESULTS = ("summary.json", "figure.png", "recording.rrd")

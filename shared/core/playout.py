@@ -5,7 +5,7 @@ that turns a random network delay into the constant one is a mailbox: the receiv
 puts the sample of state k under k, and the consumer's tick n takes k = n - d. A sample is **late**
 when it is not there at that tick, and for no other reason: there are no release instants, no
 guard and no release thread. Pure module: every time is an explicit argument, no clock, no threads
-(the caller serialises push and take, shared/node.py::PlayoutWorker does it with a lock).
+(the caller serialises push and take, shared/runtime/node.py::PlayoutWorker does it with a lock).
 
 Timeline of the sample of state k (docs/timing.md): created during tick k - 1 and stamped t_send
 (sender clock), it arrives at t_arrival (receiver clock), and is consumed at tick k + d. Two numbers

@@ -62,7 +62,7 @@ def _sleep_until(t: float) -> None:
 
 
 def _child(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "teleop.shared.bench_transport", *args],
+    return subprocess.Popen([sys.executable, "-m", "teleop.shared.commands.bench_transport", *args],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
 
@@ -149,7 +149,7 @@ def _report(fwd: list[float], back: list[float], rtt: list[float], lost: int, ho
 # ---- (b) Zenoh ------------------------------------------------------------------------------------------
 
 def _session(mode: str, endpoint: str):
-    from .session import SessionOptions, open_session
+    from ..runtime.session import SessionOptions, open_session
 
     if mode == "router":
         return open_session(SessionOptions(mode="router", listen=[endpoint], multicast_scouting=False), "bench-router")

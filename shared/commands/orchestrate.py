@@ -39,13 +39,13 @@ from typing import Any
 import msgpack
 import zenoh
 
-from .auth import ENV_KEY, NONCE_LEN, SampleAuth
-from .frontdoor import OutDir, scenario_for, seconds, warn
-from .node import publish_start, publish_stop
-from .protocol import Keys
-from .rt import add_rt_args, realtime_from_args
-from .scenario import Scenario
-from .session import SessionError, SessionOptions, open_session
+from ..core.auth import ENV_KEY, NONCE_LEN, SampleAuth
+from ..core.protocol import Keys
+from ..core.scenario import Scenario
+from ..runtime.frontdoor import OutDir, scenario_for, seconds, warn
+from ..runtime.node import publish_start, publish_stop
+from ..runtime.rt import add_rt_args, realtime_from_args
+from ..runtime.session import SessionError, SessionOptions, open_session
 
 EXIT_NOT_READY = 4
 EXIT_CRASHED = 5
@@ -210,7 +210,7 @@ def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts
 
 def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
     """Every front-door check, before anything starts: one-line ValueErrors (exit 2), and warnings."""
-    from .impairments import load_channel_config
+    from ..core.impairments import load_channel_config
 
     scen, notes = scenario_for(a.scenario, a.duration, a.force_csv)
     if a.no_channel and (a.channel_config is not None or a.restart_channel_after is not None):
@@ -402,7 +402,7 @@ class _Run:
     def _viewer_sink(self) -> str | None:
         """The viewer's gRPC URL for the monitor: a child viewer (--viewer, --serve-web), or --connect
         when it answers (else reported now, within PROBE_S, and the run goes on headless)."""
-        from .viewers import probe_url, start_viewer
+        from ..views.viewers import probe_url, start_viewer
 
         a = self.a
         if a.rerun_url:

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .force_predict import floor_metrics
-from .forces import ForceProfile
-from .metrics import poles_summary, tracking_metrics
-from .scenario import Scenario
-from .sim import SimResult, simulate
+from ..core.force_predict import floor_metrics
+from ..core.forces import ForceProfile
+from ..core.metrics import poles_summary, tracking_metrics
+from ..core.scenario import Scenario
+from ..core.sim import SimResult, simulate
 
 # sim trace name -> Rerun entity path (docs/rerun.md)
 ENTITY = {
@@ -63,12 +63,12 @@ def run_to_dir(scen: Scenario, out: Path, force_csv: Path | None = None, figure:
                recording: bool = True, recording_id: str | None = None, channel_config: Path | None = None,
                seed: int = 1) -> dict:
     """channel_config: the channel's impairment TOML ([ms], [sm]; docs/channel.md), applied offline with
-    the channel's own seeded model (shared/link.py): the same faults as `teleop run --channel-config`."""
+    the channel's own seeded model (shared/core/link.py): the same faults as `teleop run --channel-config`."""
     if force_csv is not None:
         scen = replace(scen, force=ForceProfile.from_csv(force_csv))
     channel = None
     if channel_config is not None:
-        from .impairments import load_channel_config
+        from ..core.impairments import load_channel_config
 
         channel = load_channel_config(channel_config, scen.delay_ms, scen.delay_sm)
     res = simulate(scen, channel=channel, seed=seed)
@@ -79,14 +79,14 @@ def run_to_dir(scen: Scenario, out: Path, force_csv: Path | None = None, figure:
         doc["channel"] = {"config": {k: c.to_dict() for k, c in channel.items()}, "seed": seed}
     (out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
     if figure:
-        from .figure import make_figure
+        from ..views.figure import make_figure
 
         tr = dict(res.traces)
         d = scen.samples(scen.delay_ms)
         tr["x_m_delayed"] = np.concatenate([np.full(d, np.nan), tr["x_m"][: len(tr["x_m"]) - d]])
         make_figure(res.t, tr, out / "figure.png", title=f"{scen.name}: {scen.description}", h=scen.delay_ms)
     if recording:
-        from .rerun_log import log_events, open_recording, write_traces
+        from ..views.rerun_log import log_events, open_recording, write_traces
 
         rec = open_recording(recording_id or f"sim-{scen.name}", save=out / "recording.rrd")
         steps = np.arange(len(res.t))

@@ -31,14 +31,15 @@ from typing import Any
 
 import msgpack
 import zenoh
-from teleop.shared.clocksync import ClockEstimator
+
+from ..core.clocksync import ClockEstimator
 
 log = logging.getLogger(__name__)
 _NEVER = threading.Event()
 
 
 def _sleep(seconds: float) -> None:
-    # not time.sleep: see teleop.shared.rt.sleep (libfaketime with a real monotonic clock)
+    # not time.sleep: see teleop.shared.runtime.rt.sleep (libfaketime with a real monotonic clock)
     _NEVER.wait(seconds)
 
 MODES = ("peer", "client", "router")
@@ -46,7 +47,7 @@ MODES = ("peer", "client", "router")
 KNOWN_ROLES = ("router", "operator", "channel", "slave", "viewer")
 _TLS = "transport/link/tls/"
 # Link lease: a hung (SIGSTOP'd, frozen) or unplugged process is noticed after about 1 s, not Zenoh's
-# default 10 s: its liveliness token goes away (shared/liveness.py). Keep-alives every lease/4.
+# default 10 s: its liveliness token goes away (shared/runtime/liveness.py). Keep-alives every lease/4.
 LEASE_MS = 1000
 KEEP_ALIVE = 4
 _ZENOH_DEFAULT_LEASE_MS = 10000

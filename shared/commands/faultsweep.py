@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from .impairments import ImpairmentConfig
-from .scenario import Scenario, load
-from .sim import simulate
-from .supervisor import SupervisorConfig
+from ..core.impairments import ImpairmentConfig
+from ..core.scenario import Scenario, load
+from ..core.sim import simulate
+from ..core.supervisor import SupervisorConfig
 
 GAPS = (1, 2, 3, 5, 10, 20, 40, 100)
 
@@ -135,7 +135,7 @@ def plot(doc: dict[str, Any], path: Path) -> None:
 def main() -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m teleop.shared.faultsweep")
+    p = argparse.ArgumentParser(prog="python -m teleop.shared.commands.faultsweep")
     p.add_argument("--scenario", default="paper-1")
     p.add_argument("--out", type=Path, default=Path("out/gap-sweep"))
     p.add_argument("--step", type=float, default=0.5, help="grid of start times (s)")
