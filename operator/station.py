@@ -4,8 +4,6 @@ force profile, feels F_e played out at constant h, publishes master samples at T
 from __future__ import annotations
 
 import argparse
-import resource
-import sys
 import time
 
 import msgpack
@@ -14,17 +12,7 @@ import numpy as np
 from ..shared.core.protocol import MasterSample, SlaveSample, encode
 from ..shared.core.sim import MasterStation
 from ..shared.core.supervisor import HOLD, STATE_CODE, OperatorSide, OperatorTick
-from ..shared.runtime.node import (
-    ClockTracker,
-    Node,
-    PlayoutWorker,
-    Start,
-    add_common_args,
-    playout_steps,
-    run_role,
-    sample_publisher,
-    take_due,
-)
+from ..shared.runtime.node import ClockTracker, Node, RoleRun, Start, add_common_args, run_role, take_due
 from ..shared.runtime.rt import Ticker
 
 
@@ -76,43 +64,24 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(node: Node) -> int:
     op = OperatorRun(node)
-    start = op.wait()
-    if start is None:
-        print("teleop operator: no start message (is the leader running?)", file=sys.stderr)
-        return 4
-    op.begin(start)
-    for n in range(op.N):
-        if node.stop.is_set():
-            break
-        op.tick(n)
-    return op.finish()
+    return op.run(op.wait())
 
 
-class OperatorRun:
+class OperatorRun(RoleRun):
     """One run of the operator station: the master device (1) under F_h, the slave's samples played
     out at constant h, the supervisor's felt force, a master sample sent each tick."""
 
     FIELDS = ("x_s", "v_s", "F_e", "u_s")  # of a slave sample, as the supervisor takes them
 
     def __init__(self, node: Node) -> None:
-        self.node = node
-        args, scen, keys = node.args, node.scen, node.keys
-        node.install_signals()
-        self.Ts, self.N = scen.Ts, scen.steps
-        self.d = playout_steps(args, scen.delay_sm, self.Ts)
-        self.fb = PlayoutWorker(node.session, keys.sm_rx, self.d * self.Ts, expect=SlaveSample, Ts=self.Ts,
-                                auth=node.auth)
-        node.on_close(self.fb.close)
-        self.pub = sample_publisher(node.session, keys.ms_tx)
-        self.tracker = ClockTracker(node.session, keys.clock("slave"))
-        node.on_close(self.tracker.close)
+        args, keys = node.args, node.keys
+        super().__init__(node, keys.sm_rx, SlaveSample, keys.ms_tx, "slave", node.scen.delay_sm)
         self.peer_est = PeerEstimate()
         peer_sub = node.session.declare_subscriber(keys.status("slave"), self.peer_est.on_status)
         node.on_close(peer_sub.undeclare)
         node.open_telemetry()
         node.start_d_sm = self.d  # when leading: the slave conceals with the playout delay actually used here
         self.peers = ("slave",) if args.direct else ("slave", "channel")
-        self.n_done = 0
 
     def wait(self) -> Start | None:
         # leading: sync to the slave's clock while everything is idle, before the start
@@ -122,7 +91,7 @@ class OperatorRun:
         node, scen, Ts, d = self.node, self.node.scen, self.Ts, self.d
         self.start = start
         self.N = N = min(self.N, start.steps)
-        self.fb.bind(node.opener("sm"))  # sealed runs: the slave's samples of this run only
+        self.rx.bind(node.opener("sm"))  # sealed runs: the slave's samples of this run only
         self.tracker.sync(4)
         self.tracker.start()
         snap = self.tracker.snapshot()
@@ -134,20 +103,19 @@ class OperatorRun:
         self.tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed", "state",
                                                    "felt_gain")}
         self.ticker = Ticker(start.epoch, Ts)
-        self.cpu0 = resource.getrusage(resource.RUSAGE_SELF)
         self.logged_events = 0
         self.own_offset_until = -1  # after a clock step, trust only our own estimate for a while
 
     def tick(self, n: int) -> None:
-        node, fb, tracker, tr, Ts = self.node, self.fb, self.tracker, self.tr, self.Ts
+        node, rx, tracker, tr, Ts = self.node, self.rx, self.tracker, self.tr, self.Ts
         self.ticker.wait(n)
         if node.tick_events(n, self.ticker, tracker):  # the offset re-based after a step of either clock
             self.own_offset_until = n + round(2.0 / Ts)  # the slave's published estimate is stale now
-            fb.set_clock_offset(-tracker.offset())
+            rx.set_clock_offset(-tracker.offset())
         if n % 10 == 0 and tracker.has_estimate():
             stale = n < self.own_offset_until or tracker.stepping
-            fb.set_clock_offset(-tracker.offset() if stale else best_offset(tracker, self.peer_est))  # rx - tx
-        vec, delay, late = take_due(fb, n, self.d, self.FIELDS)
+            rx.set_clock_offset(-tracker.offset() if stale else best_offset(tracker, self.peer_est))  # rx - tx
+        vec, delay, late = take_due(rx, n, self.d, self.FIELDS)
         out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late)
         F_ef, F_h = out.F_e_felt, float(self.F[n])
         tr["x_m"][n], tr["v_m"][n] = self.master.X
@@ -164,10 +132,10 @@ class OperatorRun:
 
     def _report(self, n: int, out: OperatorTick, delay: float) -> None:
         """Telemetry for the monitor, the supervisor's events, the status message."""
-        node, st, tr = self.node, self.fb.buf, self.tr
+        node, st, tr = self.node, self.rx.buf, self.tr
         node.log(n, {"x_m": tr["x_m"][n], "F_h": tr["F_h"][n], "F_e_felt": out.F_e_felt,  # telemetry.FIELDS
                      "sm_delay": delay, "sm_depth": st.depth, "sm_late": st.late, "sm_lost": st.lost,
-                     "sm_duplicates": st.duplicate, "sm_rejected": self.fb.decoder.rejected_total,
+                     "sm_duplicates": st.duplicate, "sm_rejected": self.rx.decoder.rejected_total,
                      "state": tr["state"][n], "felt_gain": out.gain,
                      "period_error_ms": self.ticker.stats.last_error * 1e3, "missed": self.ticker.stats.missed})
         self.logged_events = node.report_events(self.side.sup.events, self.logged_events)
@@ -178,24 +146,20 @@ class OperatorRun:
 
     def result(self) -> dict:  # the final write's and every checkpoint's
         node, tracker, peer_est = self.node, self.tracker, self.peer_est
-        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         sup = self.side.summary()
         return {"role": "operator", "steps": self.n_done, "h_s": self.d * self.Ts, "d": self.d,
                 "epoch": self.start.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(),
-                "feedback": self.fb.stats(), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
+                "feedback": self.rx.stats(), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
                 "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
                                "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
                 "force": node.scen.force.name, "realtime": getattr(node, "realtime", None),
                 "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
                 "status_unreadable": node.status_unreadable,
-                "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (self.cpu0.ru_utime + self.cpu0.ru_stime)}
-
-    def traces(self) -> dict:
-        return {k: v[:self.n_done] for k, v in self.tr.items()}
+                "cpu_s": self.cpu_s()}
 
     def finish(self) -> int:
-        node, n_done, st = self.node, self.n_done, self.fb.buf
+        node, n_done, st = self.node, self.n_done, self.rx.buf
         node.publish_status(state="done", n=n_done)
         node.write_result(self.result(), self.traces())
         felt = self.tr["F_e_felt"][:n_done]

@@ -5,7 +5,6 @@ slave robot and its environment (2)-(4), publishes slave samples."""
 from __future__ import annotations
 
 import argparse
-import resource
 import sys
 import time
 
@@ -14,17 +13,7 @@ import numpy as np
 from ..shared.core.protocol import MasterSample, SlaveSample, encode
 from ..shared.core.sim import SlavePlant, UnstableTuning, check_stability, make_slave_side
 from ..shared.core.supervisor import HOLD, STATE_CODE, SlaveTick
-from ..shared.runtime.node import (
-    ClockTracker,
-    Node,
-    PlayoutWorker,
-    Start,
-    add_common_args,
-    playout_steps,
-    run_role,
-    sample_publisher,
-    take_due,
-)
+from ..shared.runtime.node import Node, RoleRun, Start, add_common_args, run_role, take_due
 from ..shared.runtime.rt import Ticker
 
 EXIT_HELD = 5  # the run ended, but the slave held because the delay exceeded h (unless --allow-hold)
@@ -58,19 +47,10 @@ def _run(node: Node) -> int:
         print("teleop slave: the operator's clock service does not answer", file=sys.stderr)
         return 4
     sl.design()
-    start = node.wait_start()
-    if start is None:
-        print("teleop slave: no start message (is the leader running?)", file=sys.stderr)
-        return 4
-    sl.begin(start)
-    for n in range(sl.N):
-        if node.stop.is_set():
-            break
-        sl.tick(n)
-    return sl.finish()
+    return sl.run(node.wait_start())
 
 
-class SlaveRun:
+class SlaveRun(RoleRun):
     """One run of the slave: master samples played out at constant h, the supervisor and the DGPC
     (shared/sim.make_slave_side, as in teleop sim), the slave robot and its environment (2)-(4), a
     slave sample sent each tick."""
@@ -80,21 +60,11 @@ class SlaveRun:
               "saturated", "period_error_ms")
 
     def __init__(self, node: Node) -> None:
-        self.node = node
         args, scen, keys = node.args, node.scen, node.keys
-        node.install_signals()
-        self.Ts, self.N = scen.Ts, scen.steps
-        self.d = playout_steps(args, scen.delay_ms, self.Ts)
+        super().__init__(node, keys.ms_rx, MasterSample, keys.sm_tx, "operator", scen.delay_ms)
         self.d_sm = scen.samples(scen.delay_sm)  # until the start says the operator's own
-        self.ms_in = PlayoutWorker(node.session, keys.ms_rx, self.d * self.Ts, expect=MasterSample, Ts=self.Ts,
-                                   auth=node.auth)
-        node.on_close(self.ms_in.close)
-        self.pub = sample_publisher(node.session, keys.sm_tx)
-        self.tracker = ClockTracker(node.session, keys.clock("operator"))
-        node.on_close(self.tracker.close)
         node.open_telemetry()
         self.peers = ("operator",) if args.direct else ("operator", "channel")
-        self.n_done = 0
 
     def sync_clock(self) -> bool:
         """The operator's clock is the time reference: sync before announcing readiness."""
@@ -118,9 +88,9 @@ class SlaveRun:
         if start.d_sm is not None and start.d_sm != self.d_sm:  # the operator plays out at its own --playout-h
             self.d_sm = start.d_sm
             self.side.set_feedback_delay(self.d_sm)
-        self.ms_in.bind(node.opener("ms"))  # sealed runs: the operator's samples of this run only
+        self.rx.bind(node.opener("ms"))  # sealed runs: the operator's samples of this run only
         off = self.tracker.offset()  # operator - slave
-        self.ms_in.set_clock_offset(-off)
+        self.rx.set_clock_offset(-off)
         self.epoch = start.epoch - off if start.leader == "operator" else start.epoch
         snap = self.tracker.snapshot()
         node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the slave, {self.d_sm} "
@@ -129,15 +99,14 @@ class SlaveRun:
         self.plant = SlavePlant(node.scen.plant, Ts)
         self.tr = {k: np.full(N, np.nan) for k in self.TRACES}
         self.ticker = Ticker(self.epoch, Ts)
-        self.cpu0 = resource.getrusage(resource.RUSAGE_SELF)
         self.logged_events = 0
 
     def tick(self, n: int) -> None:
-        node, ms_in, tracker, tr, plant = self.node, self.ms_in, self.tracker, self.tr, self.plant
+        node, rx, tracker, tr, plant = self.node, self.rx, self.tracker, self.tr, self.plant
         self.ticker.wait(n)
         if node.tick_events(n, self.ticker, tracker) or n % 10 == 0:  # re-based after a clock step, or due
-            ms_in.set_clock_offset(-tracker.offset())
-        vec, delay, late = take_due(ms_in, n, self.d, self.FIELDS)
+            rx.set_clock_offset(-tracker.offset())
+        vec, delay, late = take_due(rx, n, self.d, self.FIELDS)
         F_e = plant.F_e
         tr["x_s"][n], tr["v_s"][n] = plant.X
         out = self.side.tick(n, vec, plant.X, F_e, peer_alive=node.peer_alive(self.peers), late=late)
@@ -156,11 +125,11 @@ class SlaveRun:
 
     def _report(self, n: int, out: SlaveTick, delay: float, F_e: float) -> None:
         """Telemetry for the monitor, the supervisor's events, the status message (with the clock)."""
-        node, st, tr, ms_in = self.node, self.ms_in.buf, self.tr, self.ms_in
+        node, st, tr, rx = self.node, self.rx.buf, self.tr, self.rx
         vals = {"x_s": tr["x_s"][n], "x_m_pred": out.x_m_pred, "x_m_rx": tr["x_m_rx"][n],  # telemetry.FIELDS
                 "F_e": F_e, "u_s": out.u_s, "w": out.w, "dw": out.dw, "e": out.e,
                 "ms_delay": delay, "ms_depth": st.depth, "ms_late": st.late, "ms_lost": st.lost,
-                "ms_duplicates": st.duplicate, "ms_rejected": ms_in.decoder.rejected_total,
+                "ms_duplicates": st.duplicate, "ms_rejected": rx.decoder.rejected_total,
                 "state": tr["state"][n], "period_error_ms": tr["period_error_ms"][n],
                 "missed": self.ticker.stats.missed}
         self.logged_events = node.report_events(self.side.sup.events, self.logged_events)
@@ -176,22 +145,18 @@ class SlaveRun:
 
     def result(self) -> dict:  # the final write's and every checkpoint's
         node, scen, side = self.node, self.node.scen, self.side
-        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         sup = side.summary()
         return {"role": "slave", "steps": self.n_done, "h_s": self.d * self.Ts, "d": self.d, "d_sm": self.d_sm,
                 "epoch_local": self.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(),
-                "master_in": self.ms_in.stats(), "concealed": side.sup.concealed, "clock": self.tracker.snapshot(),
+                "master_in": self.rx.stats(), "concealed": side.sup.concealed, "clock": self.tracker.snapshot(),
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
                 "limits": {"u_max_N": scen.limits.u_max_N, "du_max_N_per_s": scen.limits.du_max_N_per_s},
                 "realtime": getattr(node, "realtime", None), "peers": node.liveness.snapshot(),
                 "ctl_rejected": dict(node.ctl_rejected), "status_unreadable": node.status_unreadable,
-                "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (self.cpu0.ru_utime + self.cpu0.ru_stime)}
-
-    def traces(self) -> dict:
-        return {k: v[:self.n_done] for k, v in self.tr.items()}
+                "cpu_s": self.cpu_s()}
 
     def finish(self) -> int:
-        node, n_done, st, tr = self.node, self.n_done, self.ms_in.buf, self.tr
+        node, n_done, st, tr = self.node, self.n_done, self.rx.buf, self.tr
         node.publish_status(state="done", n=n_done)
         node.write_result(self.result(), self.traces())
         err = tr["x_s"][:n_done] - tr["x_m_rx"][:n_done]  # against the master's position as played out (t - h)

@@ -10,6 +10,7 @@ import contextlib
 import io
 import json
 import os
+import resource
 import secrets
 import signal
 import sys
@@ -579,6 +580,57 @@ def run_role(role: str, args: argparse.Namespace, body: Callable[[Node], int]) -
         return 2
     finally:
         node.close()
+
+
+class RoleRun:
+    """What the operator's and the slave's runs share: the peer's samples played out at constant h
+    (rx, d), this end's sample publisher (pub), the peer's clock (tracker), the step loop, the traces,
+    the CPU count. A subclass sets N, tr and ticker in begin(start) and implements tick(n), finish()."""
+
+    def __init__(self, node: Node, rx_key: str, expect: type, tx_key: str, peer: str, default_h: float) -> None:
+        self.node = node
+        node.install_signals()
+        self.Ts, self.N = node.scen.Ts, node.scen.steps
+        self.d = playout_steps(node.args, default_h, self.Ts)
+        self.rx = PlayoutWorker(node.session, rx_key, self.d * self.Ts, expect=expect, Ts=self.Ts, auth=node.auth)
+        node.on_close(self.rx.close)
+        self.pub = sample_publisher(node.session, tx_key)
+        self.tracker = ClockTracker(node.session, node.keys.clock(peer))
+        node.on_close(self.tracker.close)
+        self.n_done = 0
+        self.tr: dict[str, np.ndarray] = {}
+        self._cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+
+    def run(self, start: Start | None) -> int:
+        """Steps 0 .. N-1 (a stop signal or the leader's stop ends them early), then finish(). 4 when
+        no start came."""
+        if start is None:
+            print(f"teleop {self.node.role}: no start message (is the leader running?)", file=sys.stderr)
+            return 4
+        self.begin(start)
+        self._cpu0 = resource.getrusage(resource.RUSAGE_SELF)  # the run's own CPU, not the design's
+        for n in range(self.N):
+            if self.node.stop.is_set():
+                break
+            self.tick(n)
+        return self.finish()
+
+    def begin(self, start: Start) -> None:
+        raise NotImplementedError
+
+    def tick(self, n: int) -> None:
+        raise NotImplementedError
+
+    def finish(self) -> int:
+        raise NotImplementedError
+
+    def traces(self) -> dict[str, np.ndarray]:
+        """The traces of the steps done (views: rows < n_done no longer change)."""
+        return {k: v[:self.n_done] for k, v in self.tr.items()}
+
+    def cpu_s(self) -> float:
+        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+        return (cpu1.ru_utime + cpu1.ru_stime) - (self._cpu0.ru_utime + self._cpu0.ru_stime)
 
 
 def take_due(worker: PlayoutWorker, n: int, d: int, fields: tuple[str, ...]) -> tuple[np.ndarray | None, float, int]:
