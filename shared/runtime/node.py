@@ -368,9 +368,16 @@ class Node:
         s = float(getattr(self.args, "serve_results", 0.0) or 0.0)
         if s <= 0 or self.out is None or self.signalled.is_set():
             return
+        self._end_telemetry()  # the monitor sees this role's end now, not when the wait is over
         print(f"teleop {self.role}: serving the results of run {self.run_id} on "
               f"{self.keys.prefix}/results/{self.role} for {s:g} s", file=sys.stderr, flush=True)
         self.signalled.wait(s)
+
+    def _end_telemetry(self) -> None:
+        if self.telem is not None:
+            with contextlib.suppress(Exception):
+                self.telem.close(final=self._final)  # done=True: the monitor knows this role ended
+            self.telem = None
 
     def open_telemetry(self) -> None:
         """The telemetry publisher (shared/runtime/telemetry.py): one message about every 50 ms whatever Ts."""
@@ -493,9 +500,7 @@ class Node:
                 fn()
         if self._ckpt is not None:
             self._ckpt.close()
-        if self.telem is not None:
-            with contextlib.suppress(Exception):
-                self.telem.close(final=self._final)  # done=True: the monitor knows this role ended
+        self._end_telemetry()
         self.session.close()
 
     def on_close(self, fn: Callable[[], Any]) -> None:
