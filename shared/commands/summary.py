@@ -172,6 +172,7 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
         "realtime": {"operator": get(op, "realtime"), "slave": get(sl, "realtime"),
                      "channel": get(chs[0], "realtime") if chs else None, "router": get(orch, "realtime")},
         "wall_s": wall_s,
+        **_sealing(op, sl),  # a summary of processes started by hand: what they said
         **(run_info or {}),  # teleop run: session_name, router_endpoint, sealed, key_id (attachable)
     }
     if ch is not None and len(chs) > 1:
@@ -201,6 +202,16 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     summary["partial"] = bool(missing or partial_parts or short)
     _write_summary(out, summary)
     return summary
+
+
+def _sealing(op: dict | None, sl: dict | None) -> dict:
+    """sealed / key_id as the operator and the slave wrote them; sealed only when both were (one
+    end unsealed means the run was not). Empty when neither says (older results)."""
+    said = [d for d in (op, sl) if isinstance(d, dict) and "sealed" in d]
+    if not said:
+        return {}
+    ids = {d.get("key_id") for d in said}
+    return {"sealed": all(bool(d["sealed"]) for d in said), "key_id": ids.pop() if len(ids) == 1 else None}
 
 
 def _write_summary(out: Path, summary: dict) -> None:

@@ -410,6 +410,9 @@ class Node:
         doc.setdefault("run_id", self.run_id)
         doc.setdefault("scenario", str(self.args.scenario))  # what `teleop summarize` defaults to
         doc.setdefault("duration_s", self.scen.duration)
+        if self.role in TX_DIRECTION:  # what `teleop summarize --session` reports as the run's sealing
+            doc.setdefault("sealed", self.auth is not None)
+            doc.setdefault("key_id", self.auth.key_id.hex() if self.auth is not None else None)
         self._final = {k: doc.get(k) for k in ("steps", "partial", "cpu_s", "timing") if k in doc}
         self._ckpt.final(doc, traces)  # after any checkpoint in flight; none is written after it
 

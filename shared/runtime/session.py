@@ -204,8 +204,20 @@ def parse_endpoint(ep: str) -> tuple[str, str, int] | None:
 
 # --------------------------------------------------------------------------------- TLS file checks
 def _openssl(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["openssl", *args], check=False, capture_output=True, text=True, input=stdin,
-                          timeout=10)
+    """openssl, killed after 10 s by a timer thread. Not subprocess.run(timeout=): its timed wait
+    polls with time.sleep, which raises OSError (EINVAL) on every call under libfaketime 0.9.10 with
+    FAKETIME_DONT_FAKE_MONOTONIC=1 (the guide's clock-offset recipe): a traceback instead of a
+    certificate check, whenever openssl had not exited at the first poll."""
+    p = subprocess.Popen(["openssl", *args], stdin=subprocess.PIPE if stdin is not None else subprocess.DEVNULL,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    timer = threading.Timer(10.0, p.kill)
+    timer.daemon = True
+    timer.start()
+    try:
+        out, err = p.communicate(stdin)
+    finally:
+        timer.cancel()
+    return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
 def _cert_info(path: Path, what: str) -> dict[str, str]:
