@@ -266,6 +266,63 @@ def test_clock_queries_through_acl(certs: Path, router: str) -> None:
           f"impersonated channel clock unreachable")
 
 
+# ----------------------------------------------------------------------------------------- results
+SERVERS = ("operator", "channel", "slave")  # each serves teleop/<name>/results/<own role>/** (issue 13)
+QUERIERS = {"viewer", "operator"}  # may query teleop/<name>/results/** and receive the replies
+
+
+def test_results_queries_through_acl(certs: Path, router: str) -> None:
+    """Every process role declares a results queryable for EVERY role (its own and the two others);
+    only the one on its own key is routed to. Its own queryable also answers a wide query with a
+    forged reply on another role's key, which the router drops (ingress reply). Each of the four
+    roles then queries each role's results and all of them at once; replies a session gets from its
+    own queryables (in-process, outside access control) are left out."""
+    sessions: dict[str, zenoh.Session] = {}
+    queryables = []
+
+    def serve(server: str, target: str):
+        def on_query(q: zenoh.Query) -> None:
+            q.reply(f"teleop/{NAME}/results/{target}/run1/summary", f"{server}".encode())
+            if target == server and str(q.key_expr) == f"teleop/{NAME}/results/**":
+                for other in SERVERS:
+                    if other != server:  # a reply on another role's results key: dropped by the router
+                        q.reply(f"teleop/{NAME}/results/{other}/run1/forged", f"{server}".encode())
+        return on_query
+
+    def ask(who: str, key: str) -> set[tuple[str, str]]:
+        got = set()
+        for r in sessions[who].get(key, timeout=2.0):
+            if r.ok is not None:
+                got.add((str(r.ok.key_expr).split("/", 3)[3], r.ok.payload.to_bytes().decode()))
+        return {(k, snd) for k, snd in got if snd != who}
+
+    try:
+        for role in ROLES:
+            sessions[role] = open_session(client_opts(certs, router, role), role)
+        for server in SERVERS:
+            for target in SERVERS:
+                queryables.append(sessions[server].declare_queryable(f"teleop/{NAME}/results/{target}/**",
+                                                                     serve(server, target)))
+        time.sleep(0.5)
+        got = {(who, what): ask(who, f"teleop/{NAME}/results/{what}")
+               for who in ROLES for what in (*[f"{r}/**" for r in SERVERS], "**")}
+    finally:
+        for q in queryables:
+            q.undeclare()
+        for s in sessions.values():
+            s.close()
+    expected = {}
+    for who in ROLES:
+        for what in (*[f"{r}/**" for r in SERVERS], "**"):
+            targets = SERVERS if what == "**" else (what.split("/")[0],)
+            expected[(who, what)] = ({(f"{r}/run1/summary", r) for r in targets if r != who}
+                                     if who in QUERIERS else set())
+    print("\nresults queries through the ACL (querier, key -> replies as key<-server):")
+    for (who, what), replies in sorted(got.items()):
+        print(f"  {who:8s} results/{what:12s} -> " + (", ".join(f"{k}<-{s}" for k, s in sorted(replies)) or "-"))
+    assert got == expected
+
+
 # -------------------------------------------------------------------------------------- netns
 NETNS_SLAVE = """
 import json, sys, time
