@@ -30,6 +30,7 @@ DEPLOY = REPO / "deploy"
 NAME = "sec"
 N = 20  # puts per (sender, key)
 ROLES = ("operator", "channel", "slave", "viewer")
+SERVERS = ("operator", "channel", "slave")  # each serves teleop/<name>/results/<own role>/** (issue 13)
 
 
 @pytest.fixture(scope="module")
@@ -266,8 +267,37 @@ def test_clock_queries_through_acl(certs: Path, router: str) -> None:
           f"impersonated channel clock unreachable")
 
 
+# --------------------------------------------------------------------------------------- telemetry
+def test_telemetry_reaches_a_remote_monitor_by_exact_key(certs: Path, router: str) -> None:
+    """The monitor on a monitoring host (viewer certificate) subscribes to teleop/<name>/telemetry/<role>
+    by exact key: it gets each role's own telemetry and nothing a role puts on another role's key.
+    A second viewer session subscribed only to the wildcard teleop/<name>/** is printed for the record
+    (deploy/README.md: the router does not pass a wildcard subscription on to the publishers)."""
+    inbox = Inbox()
+    with open_session(client_opts(certs, router, "viewer"), "viewer") as viewer, \
+            open_session(client_opts(certs, router, "viewer"), "viewer-wildcard") as wild, \
+            open_session(client_opts(certs, router, "operator"), "operator") as operator, \
+            open_session(client_opts(certs, router, "channel"), "channel") as channel, \
+            open_session(client_opts(certs, router, "slave"), "slave") as slave:
+        subs = [viewer.declare_subscriber(f"teleop/{NAME}/telemetry/{r}", inbox.cb("viewer")) for r in SERVERS]
+        subs.append(wild.declare_subscriber(f"teleop/{NAME}/**", inbox.cb("wildcard")))
+        time.sleep(0.5)
+        pubs = {(s, r): sess.declare_publisher(f"teleop/{NAME}/telemetry/{r}")
+                for s, sess in (("operator", operator), ("channel", channel), ("slave", slave)) for r in SERVERS}
+        for _ in range(N):
+            for (s, _r), pub in pubs.items():
+                pub.put(s.encode())
+        assert wait_for(lambda: all(inbox.total("viewer", f"teleop/{NAME}/telemetry/{r}", r) >= N for r in SERVERS))
+        time.sleep(0.3)
+        for x in [*subs, *pubs.values()]:
+            x.undeclare()
+    got = {(k.rsplit("/", 1)[1], snd): n for (w, k, snd), n in inbox.counts.items() if w == "viewer"}
+    wildcard = {(k.rsplit("/", 1)[1], snd): n for (w, k, snd), n in inbox.counts.items() if w == "wildcard"}
+    print(f"\ntelemetry at the viewer by exact key (key, sender): {got}; by wildcard only: {wildcard or 'nothing'}")
+    assert got == {(r, r): N for r in SERVERS}
+
+
 # ----------------------------------------------------------------------------------------- results
-SERVERS = ("operator", "channel", "slave")  # each serves teleop/<name>/results/<own role>/** (issue 13)
 QUERIERS = {"viewer", "operator"}  # may query teleop/<name>/results/** and receive the replies
 
 
