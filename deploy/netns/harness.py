@@ -1,4 +1,4 @@
-"""Test harness around deploy/netns/netns.sh: create/remove the op/chan/slave/router namespaces and run
+"""Test harness around deploy/netns/netns.sh: create/remove the op/chan/slave/mon/router namespaces and run
 processes inside them. Import it by path (deploy/ is not a package):
 
     spec = importlib.util.spec_from_file_location("netns_harness", "deploy/netns/harness.py")
@@ -19,7 +19,7 @@ from typing import Self
 
 SCRIPT = Path(__file__).with_name("netns.sh")
 SUBNET = "10.213.0"
-HOST_NUMBER = {"router": 1, "op": 2, "chan": 3, "slave": 4}
+HOST_NUMBER = {"router": 1, "op": 2, "chan": 3, "slave": 4, "mon": 5}  # mon: a monitoring host
 ROUTER_IP = f"{SUBNET}.{HOST_NUMBER['router']}"
 
 
@@ -39,7 +39,7 @@ def unavailable_reason() -> str | None:
 
 @dataclass
 class Topology:
-    """The four namespaces; a context manager that always removes them."""
+    """The five namespaces; a context manager that always removes them."""
 
     prefix: str = "tp"
     subnet: str = SUBNET

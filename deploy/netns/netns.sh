@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# Network namespaces for a one-machine "multi-host" test bed: op, chan, slave and router, each with its
+# Network namespaces for a one-machine "multi-host" test bed: op, chan, slave, mon and router, each with its
 # own network stack, joined by veth pairs to a bridge that lives INSIDE the router namespace (the root
 # namespace's network is never touched). Private subnet, default 10.213.0.0/24:
 #
-#   router 10.213.0.1 (bridge)   op 10.213.0.2   chan 10.213.0.3   slave 10.213.0.4
+#   router 10.213.0.1 (bridge)   op 10.213.0.2   chan 10.213.0.3   slave 10.213.0.4   mon 10.213.0.5
+#   (mon: a monitoring host, for `teleop monitor` and `teleop summarize` with the viewer certificate)
 #
 #   deploy/netns/netns.sh up                     create (idempotent: an existing bed is rebuilt)
 #   deploy/netns/netns.sh down                   remove everything (idempotent)
-#   deploy/netns/netns.sh exec op -- CMD ARGS    run CMD inside namespace op (op|chan|slave|router)
+#   deploy/netns/netns.sh exec op -- CMD ARGS    run CMD inside namespace op (op|chan|slave|mon|router)
 #   deploy/netns/netns.sh run -- CMD ARGS        up, run CMD (in the root namespace; it uses `exec`), down
 #   deploy/netns/netns.sh status                 list namespaces and addresses
 #
@@ -18,8 +19,8 @@ set -euo pipefail
 
 prefix=${NETNS_PREFIX:-tp}
 subnet=${NETNS_SUBNET:-10.213.0}
-hosts=(op chan slave)
-declare -A ip=([router]=1 [op]=2 [chan]=3 [slave]=4)
+hosts=(op chan slave mon)
+declare -A ip=([router]=1 [op]=2 [chan]=3 [slave]=4 [mon]=5)
 
 ns() { echo "$prefix-$1"; }
 br="${prefix}br"
@@ -76,7 +77,7 @@ case "$cmd" in
     down) down ;;
     status) status ;;
     exec)
-        h=${1:?usage: netns.sh exec op|chan|slave|router -- CMD}; shift
+        h=${1:?usage: netns.sh exec op|chan|slave|mon|router -- CMD}; shift
         [[ "${1:-}" == "--" ]] && shift
         exec ip netns exec "$(ns "$h")" "$@"
         ;;
