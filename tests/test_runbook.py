@@ -128,7 +128,7 @@ class Hosts:
         self.topo, self.root = topo, root
         self.ip = {doc: topo.ip(ns) for ns, doc in HOSTS.values()}
         self.procs: list[tuple[str, str, subprocess.Popen, Path]] = []
-        self.n = 0
+        self.logs: list[tuple[str, Path]] = []  # every command's output, in order
         for host in [*HOSTS, "trusted"]:
             (root / host / "home").mkdir(parents=True, exist_ok=True)
             (root / host / "logs").mkdir(exist_ok=True)
@@ -142,9 +142,9 @@ class Hosts:
         return sh if host == "trusted" else self.topo.argv(HOSTS[host][0], sh)
 
     def log(self, host: str, cmd: str) -> Path:
-        self.n += 1
         prog = re.sub(r"\W+", "-", " ".join(w for w in cmd.split()[:6] if w.isidentifier() or w == "teleop"))[:40]
-        return self.root / host / "logs" / f"{self.n:02d}-{prog}.log"
+        self.logs.append((host, self.root / host / "logs" / f"{len(self.logs) + 1:02d}-{prog}.log"))
+        return self.logs[-1][1]
 
     def run(self, host: str, cmd: str, timeout: float = 120) -> str:
         log = self.log(host, cmd)
@@ -190,30 +190,44 @@ def _one_run(hosts: Hosts, run: str, blocks: list[Block]) -> dict:
     mon = hosts.root / "monitor" / "home"
     for stale in (mon / "run.rrd", mon / "lab1-results"):
         shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink(missing_ok=True)
+    first_log = len(hosts.logs)
     t0 = time.monotonic()
-    procs = {}
+    procs: dict[tuple[str, str], subprocess.Popen] = {}
+    ends: dict[str, Path] = {}
+    table = ""
     try:
         for host, cmd in reversed(terminals):  # any order: the router last
-            procs[(host, cmd.split()[cmd.split().index("teleop") + 1])] = hosts.start(host, cmd)
+            role = cmd.split()[cmd.split().index("teleop") + 1]
+            procs[(host, role)] = hosts.start(host, cmd)
+            if role in ("operator", "channel", "slave"):
+                ends[role] = hosts.procs[-1][3]
             time.sleep(0.2)
-        monitor = procs[("monitor", "monitor")]
-        try:
-            monitor.wait(DURATION + 90)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"{run}: the monitor did not end after the run\n{hosts.tails()}")
+        # the run is over when operator, channel and slave have printed their end line ("run ID ended: ...")
+        deadline = time.monotonic() + DURATION + 60
+        while not all(" ended: " in log.read_text() for log in ends.values()):
+            died = {k: p.returncode for k, p in procs.items() if p.poll() is not None}
+            assert not died, f"{run}: ended before the run did {died}\n{hosts.tails()}"
+            assert time.monotonic() < deadline, f"{run}: the run did not end\n{hosts.tails()}"
+            time.sleep(0.2)
         t_run = time.monotonic() - t0
-        died = {k: p.returncode for k, p in procs.items() if p.poll() not in (None, 0)}
-        assert not died, f"{run}: exited with an error {died}\n{hosts.tails()}"
-        assert monitor.returncode == 0
         for b in blocks:
             if b.host == "monitor" and b.step == f"{step}-results":
                 for cmd in b.commands:
                     table = hosts.run("monitor", cmd)
         t_all = time.monotonic() - t0
+        monitor = procs[("monitor", "monitor")]
+        try:  # the guide: the monitor ends by itself after the run, its recording complete
+            monitor.wait(max(1.0, 15.0 - (t_all - t_run)))
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{run}: the monitor did not end by itself within 15 s of the run's end (the processes "
+                        f"serve their results; has their final telemetry, done, been sent?)\n{hosts.tails()}")
+        assert monitor.returncode == 0, hosts.tails()
+        died = {k: p.returncode for k, p in procs.items() if p.poll() not in (None, 0)}
+        assert not died, f"{run}: exited with an error {died}\n{hosts.tails()}"
     finally:
         rcs = hosts.stop_all()
     s = json.loads((mon / "lab1-results" / "summary.json").read_text())
-    logs = {f"{h}/{p.name}": p.read_text() for h in HOSTS for p in sorted((hosts.root / h / "logs").glob("*.log"))}
+    logs = {f"{h}/{p.name}": p.read_text() for h, p in hosts.logs[first_log:]}
     return {"summary": s, "table": table, "t_run": t_run, "t_all": t_all, "rcs": rcs, "logs": logs,
             "rrd": mon / "run.rrd"}
 
@@ -249,7 +263,7 @@ def test_the_runbook_on_namespaces(bed) -> None:
               f"ms {s['ms']['released']}/{s['ms']['consumed']} late {s['ms']['late']} lost {s['ms']['lost']}, "
               f"sm {s['sm']['released']}/{s['sm']['consumed']} late {s['sm']['late']} lost {s['sm']['lost']}; "
               f"max_abs_diff_vs_sim_m {s['max_abs_diff_vs_sim_m']:.3g}; slave's estimate of the operator's clock "
-              f"{clock['offset']:+.6f} s (bound {clock['bound'] * 1e3:.3f} ms); sealed {s.get('sealed')}; "
+              f"{clock['offset']:+.6f} s (bound {clock['bound'] * 1e3:.3f} ms); "
               f"run.rrd {r['rrd'].stat().st_size if r['rrd'].exists() else 0} bytes")
         for name, text in r["logs"].items():
             for line in text.splitlines():
@@ -261,7 +275,13 @@ def test_the_runbook_on_namespaces(bed) -> None:
             assert x["late"] == 0 and x["lost"] == 0 and x["rejected"] == 0, (run, d, x)
         assert s["max_abs_diff_vs_sim_m"] <= 1e-9, run
         assert abs(clock["offset"] - (SHIFT if run == "clockshift" else 0.0)) < 1e-3, (run, clock)
-        assert s.get("sealed") is True, (run, s.get("sealed"))
+        # sealed: the distributed summary.json carries no "sealed" field (teleop run's does); the operator's
+        # and the slave's journal start lines say it, and nothing was rejected (above)
+        for role in ("operator", "slave"):
+            start = [ln for text in r["logs"].values() for ln in text.splitlines()
+                     if ln.startswith(f"teleop {role}: run ") and " of session " in ln]
+            assert len(start) == 1 and start[0].endswith("; sealed"), (run, role, start)
+        assert s.get("sealed", True) is True, run
         assert r["rrd"].exists() and r["rrd"].stat().st_size > 10_000, run
         ids = _latest_run_ids(root)
         assert len(set(ids.values())) == 1, ids
