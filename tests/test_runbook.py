@@ -293,3 +293,41 @@ def test_the_runbook_on_namespaces(bed) -> None:
             for old in seen_ids:
                 assert any((root / h / "home" / "teleop-runs" / old).glob("*.json")), (h, old)
     print(f"runbook: run ids {seen_ids}; total {time.monotonic() - t0:.1f} s")
+
+
+class _Loopback:
+    """Hosts without namespaces, for a check that needs no network."""
+
+    def argv(self, ns: str, cmd: list[str]) -> list[str]:
+        return list(cmd)
+
+    def ip(self, ns: str) -> str:
+        return "127.0.0.1"
+
+
+def test_a_host_an_hour_behind_the_certificates_is_refused(tmp_path: Path) -> None:
+    """Section 6: TLS needs every clock inside the certificates' validity window. The guide's own
+    faketime recipe (section 6's operator block) with -1h instead of +2.5s, right after section 1
+    made the certificates: one line saying "not valid yet", exit 3, before any network traffic."""
+    if shutil.which("faketime") is None and shutil.which("apt-get"):
+        subprocess.run(["apt-get", "install", "-y", "-q", "faketime"], capture_output=True, check=False)
+    assert shutil.which("faketime"), "faketime is not installed (scripts/install-test-tools installs it)"
+    blocks = guide_blocks()
+    hosts = Hosts(_Loopback(), tmp_path)
+    for b in blocks:
+        if b.step == "certs":
+            for cmd in b.commands:
+                hosts.run("trusted", cmd)
+    shutil.copytree(tmp_path / "trusted" / "home" / "teleop-certs", tmp_path / "operator" / "home" / "teleop-certs")
+    for b in blocks:
+        if b.step == "install" and b.host in ("all", "operator"):
+            for cmd in b.commands:
+                hosts.run("operator", cmd)
+    (cmd,) = next(b.commands for b in blocks if b.step == "clockshift")
+    assert "faketime -f +2.5s" in cmd
+    behind = cmd.replace("faketime -f +2.5s", "faketime -f -1h")
+    r = subprocess.run(hosts.argv("operator", behind), cwd=tmp_path / "operator" / "home", env=hosts.env("operator"),
+                       capture_output=True, text=True, timeout=60, check=False)
+    print(f"\nan operator host 1 h behind: exit {r.returncode}: {r.stderr.strip()}")
+    assert r.returncode == 3, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "is not valid yet (notBefore" in r.stderr, r.stderr

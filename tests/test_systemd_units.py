@@ -4,6 +4,7 @@ whitespace), is a command line the real `teleop` argument parser accepts, for bo
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 import shutil
@@ -128,6 +129,9 @@ def test_systemd_analyze_verify(unit: Path, tmp_path: Path) -> None:
     """The unit as installed (each template as its two instances), with the program paths pointed at
     binaries that exist here (verify checks that ExecStart's program is executable)."""
     sa = shutil.which("systemd-analyze")
+    if sa is None and os.geteuid() == 0 and shutil.which("apt-get"):  # CI runs as root
+        subprocess.run(["apt-get", "install", "-y", "-q", "systemd"], capture_output=True, check=False)
+        sa = shutil.which("systemd-analyze")
     if sa is None:
         pytest.fail("systemd-analyze not found: scripts/install-test-tools installs systemd")
     teleop = Path(sys.executable).with_name("teleop")
