@@ -5,11 +5,12 @@ processes started by hand, the operator leading the start), each behind an optio
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from teleop.shared.runtime.procs import stop_process
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
@@ -18,8 +19,8 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
               duration: float | None = None, prefix: dict[str, list[str]] | None = None,
               extra: dict[str, list[str]] | None = None, channel: bool = True,
               timeout: float = 150) -> dict:
-    from teleop.shared.scenario import load
-    from teleop.shared.summary import assemble
+    from teleop.shared.commands.summary import assemble
+    from teleop.shared.core.scenario import load
 
     prefix = prefix or {}
     extra = extra or {}
@@ -47,7 +48,7 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
         if not channel:
             common += ["--direct"]
         if not any("--insecure" in x or "--sample-key" in x for x in extra.values()):
-            from teleop.shared.auth import keygen  # sealed, as a deployment: one key file for the run
+            from teleop.shared.core.auth import keygen  # sealed, as a deployment: one key file for the run
 
             common += ["--sample-key", str(keygen(parts / "sample.key"))]
         roles = ["slave", "operator"] + (["channel"] if channel else [])
@@ -65,13 +66,7 @@ def run_roles(tmp: Path, *, router_listen: str, connect: str, name: str, scenari
                 f"--- {r}\n" + (parts / f"{r}.log").read_text()[-2000:] for r in roles))
     finally:
         for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_process(p, 10)
         for f in logs.values():
             f.close()
     scen = load(scenario)

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop.shared.orchestrate import EXIT_CRASHED
+from teleop.shared.commands.orchestrate import EXIT_CRASHED
+from teleop.shared.runtime.procs import stop_process
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc, PR_SET_PDEATHSIG")
 
@@ -115,7 +116,7 @@ def _assert_gone(kids: dict[str, int], name: str, within_s: float = 2.0, parts: 
 
 
 def _assert_recording_readable(out: Path):
-    from teleop.shared.rerun_log import read_scalars
+    from teleop.shared.views.rerun_log import read_scalars
 
     assert (out / "figure.png").read_bytes()[:4] == b"\x89PNG"
     rr = read_scalars(out / "recording.rrd")
@@ -213,8 +214,8 @@ def test_assemble_writes_what_it_can_when_parts_are_missing(tmp_path):
     import shutil
     from dataclasses import replace
 
-    from teleop.shared.scenario import load
-    from teleop.shared.summary import assemble
+    from teleop.shared.commands.summary import assemble
+    from teleop.shared.core.scenario import load
 
     run = Run(tmp_path, "miss", 6)
     run.wait_running(1.0)
@@ -237,7 +238,7 @@ def test_assemble_writes_what_it_can_when_parts_are_missing(tmp_path):
 def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
     """No orchestrator: router, slave, operator --lead, channel by hand; the channel is killed and a
     second one started by hand picks up the start the leading operator keeps republishing."""
-    from teleop.shared.orchestrate import free_port
+    from teleop.shared.commands.orchestrate import free_port
 
     port = free_port()
     name = f"hand{os.getpid()}"
@@ -245,7 +246,7 @@ def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
     parts.mkdir()
     common = ["--scenario", "paper-1", "--duration", "8", "--name", name, "--out", str(parts), "--mode", "client",
               "--connect", f"tcp/127.0.0.1:{port}", "--no-rerun"]
-    from teleop.shared.auth import keygen
+    from teleop.shared.core.auth import keygen
 
     common += ["--sample-key", str(keygen(parts / "sample.key"))]  # sealed; the channel ignores it
     procs: dict[str, subprocess.Popen] = {}
@@ -272,11 +273,81 @@ def test_a_channel_started_by_hand_rejoins_an_operator_led_session(tmp_path):
             assert procs[key].wait(60) == 0, (parts / f"{key}.log").read_text()
     finally:
         for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-                p.wait(10)
+            stop_process(p, 10)
     c2 = json.loads((parts / "channel-2.json").read_text())
     assert c2["joined_late_s"] > 1.5 and any(e["kind"] == "joined_late" for e in c2["events"])
     for d in ("ms", "sm"):
         assert c2["directions"][d]["forwarded"] > 40, c2["directions"][d]  # about the last 4.5 s of 8
     assert json.loads((parts / "slave.json").read_text())["steps"] == 160
+
+
+def test_the_status_callback_counts_what_it_cannot_read():
+    """Status is unsealed: whatever arrives there is counted, never raised into Zenoh."""
+    import types
+
+    import msgpack
+    from teleop.shared.commands.orchestrate import Status
+
+    st = Status()
+    payloads = [b"\xc1", msgpack.packb([1, 2]), msgpack.packb({"role": [1]}),  # role unhashable
+                msgpack.packb({"role": "operator", "x_m": 0.1}),  # x_m without its step n
+                msgpack.packb({"role": "operator", "state": "running", "n": 3, "x_m": 0.25}),
+                msgpack.packb({"role": "slave", "state": "ready"})]
+    for b in payloads:
+        st.on_sample(types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda b=b: b)))
+    assert st.unreadable == 4
+    assert st.x_m == {3: 0.25} and st.ready(["operator", "slave"])
+
+
+def test_an_orchestrator_failure_is_one_line_and_an_exit_code(tmp_path, monkeypatch, capsys):
+    from teleop.shared.cli import main
+    from teleop.shared.commands import orchestrate
+
+    def fail(self):
+        raise RuntimeError("the router went away\nwhile publishing")
+
+    monkeypatch.setattr(orchestrate._Run, "main", fail)
+    assert main(["run", "--duration", "1", "--out", str(tmp_path / "out"), "--quiet"]) == orchestrate.EXIT_NOT_READY
+    err = capsys.readouterr().err
+    assert err == "teleop run: RuntimeError: the router went away while publishing\n"
+    assert main(["run", "--duration", "1", "--out", "/sys/teleop-no-such-out", "--quiet"]) == 2  # mkdir refused
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop run: cannot use the output folder: [Errno")
+
+
+def _fds_into(folder: Path) -> list[str]:
+    """What this process holds open below folder (from /proc/self/fd)."""
+    held = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # the descriptor of the listing itself, closed by now
+            continue
+        if target.startswith(str(folder)):
+            held.append(target)
+    return held
+
+
+def test_teleop_run_holds_no_descriptor_of_its_folder_while_and_after_it_runs(tmp_path, monkeypatch, capsys):
+    """The children's logs are theirs: the orchestrator closes its copy once a child is spawned, and
+    after the run nothing below --out is open (child logs, the folder's lock, results)."""
+    from teleop.shared.cli import main
+    from teleop.shared.commands import orchestrate
+
+    out = tmp_path / "out"
+    during: list[list[str]] = []
+    wait_ready = orchestrate._Run._wait_ready
+
+    def spy(self):
+        ok = wait_ready(self)
+        during.append(sorted(p for p in _fds_into(out) if p.endswith(".log")))
+        return ok
+
+    monkeypatch.setattr(orchestrate._Run, "_wait_ready", spy)
+    assert main(["run", "--scenario", "paper-1", "--duration", "1", "--out", str(out), "--quiet",
+                 "--name", f"fds{os.getpid()}"]) == 0
+    assert during == [[]]
+    assert sorted(p.name for p in (out / "parts").glob("*.log")) == ["channel.log", "monitor.log", "operator.log",
+                                                                    "slave.log"]
+    assert _fds_into(out) == []
+    capsys.readouterr()

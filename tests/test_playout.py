@@ -1,11 +1,15 @@
+import heapq
 import math
+import threading
+import time
 import types
 from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from teleop.shared.playout import (
+from teleop.shared.core.metrics import summary_stats
+from teleop.shared.core.playout import (
     ACCEPTED,
     DUPLICATE,
     OUT_OF_WINDOW,
@@ -16,9 +20,8 @@ from teleop.shared.playout import (
     Mailbox,
     Stats,
     Taken,
-    summary_stats,
 )
-from teleop.shared.protocol import MasterSample, SlaveSample, encode
+from teleop.shared.core.protocol import MasterSample, SlaveSample, encode
 
 TS = 0.05  # sender and consumer step [s]
 D = 20  # playout delay in steps
@@ -446,8 +449,41 @@ def _zsample(payload: bytes):
     return types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda: payload))
 
 
+def test_channel_direction_puts_without_holding_its_lock():
+    """A put that blocks (congestion control BLOCK) must not stall the subscriber callback, which
+    needs the direction's lock for every arrival."""
+    from teleop.channel.emulator import Direction
+
+    in_put, done = threading.Event(), threading.Event()
+    lock_free: list[bool] = []
+    put: list[bytes] = []
+
+    def blocking_put(payload: bytes) -> None:
+        in_put.set()
+        done.wait(5)
+        put.append(payload)
+
+    d = Direction.__new__(Direction)
+    d.errors, d.forward_error, d.applied_by_k, d.heap = [], Stats(), OrderedDict(), []
+    d.pub = types.SimpleNamespace(put=blocking_put)
+    d.tracker = types.SimpleNamespace(close=lambda: None)
+    d._start(FakeSession(), "src", "channel:test")
+    t0 = time.time()
+    with d.cv:
+        heapq.heappush(d.heap, (t0, 1, b"sample-7", 7, t0 - 0.25))
+        d.cv.notify()
+    assert in_put.wait(5)
+    lock_free.append(d.cv.acquire(timeout=1.0))  # what the callback does for the next arrival
+    if lock_free[0]:
+        d.cv.release()
+    done.set()
+    d.close()
+    assert lock_free == [True] and put == [b"sample-7"]
+    assert list(d.applied_by_k) == [7] and d.applied_by_k[7] >= 0.25 and len(d.errors) == 1
+
+
 def test_playout_worker_type_checks_from_the_first_sample_and_takes_at_its_clock():
-    from teleop.shared.node import PlayoutWorker
+    from teleop.shared.runtime.node import PlayoutWorker
 
     now = [10.0]
     sess = FakeSession()
@@ -475,7 +511,7 @@ def test_playout_worker_type_checks_from_the_first_sample_and_takes_at_its_clock
 
 
 def test_summary_direction_from_worker_stats():
-    from teleop.shared.summary import _direction
+    from teleop.shared.commands.summary import _direction
 
     mb = Mailbox(start=1)
     for k in range(1, 11):

@@ -1,6 +1,6 @@
 """What the three processes share: CLI options, the Zenoh session, the start handshake, status
 messages, the playout worker, clock tracking, telemetry for the monitor, and the per-process result
-files. No Rerun here: `teleop monitor` (shared/monitor.py) is the only process that imports it.
+files. No Rerun here: `teleop monitor` (shared/views/monitor.py) is the only process that imports it.
 Thin wiring only; the logic lives in the pure core."""
 
 from __future__ import annotations
@@ -23,17 +23,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .auth import NONCE_LEN, AuthError, SampleAuth, Seal, is_sealed, peek
-from .clocksync import ClockEstimator
-from .forces import ForceProfile
+from ..core.auth import NONCE_LEN, AuthError, SampleAuth, Seal, is_sealed, peek
+from ..core.clocksync import ClockEstimator
+from ..core.forces import ForceProfile
+from ..core.playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
+from ..core.protocol import Decoder, Keys
+from ..core.scenario import Scenario, load
 from .frontdoor import seconds
 from .liveness import Liveness
-from .playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
-from .protocol import Decoder, Keys
 from .results import ResultsServer, open_run_folder, run_id
 from .rt import WallWatch, add_rt_args, realtime_from_args, wall_minus_monotonic
 from .rt import sleep as rt_sleep
-from .scenario import Scenario, load
 from .session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 from .telemetry import TelemetryPublisher, telemetry_key
 
@@ -103,7 +103,7 @@ class Start:
     epoch: float      # in the leader's clock (operator's clock when it leads)
     steps: int
     leader: str
-    nonce: bytes = b""  # the run's nonce: bound into every sample's tag (shared/auth.py)
+    nonce: bytes = b""  # the run's nonce: bound into every sample's tag (shared/core/auth.py)
     sealed: bool = False
     # the operator's playout delay in samples (its --playout-h), which the slave's concealment and
     # master prediction need (F_e as felt at the master); None: the scenario's delay_sm
@@ -136,6 +136,7 @@ class Node:
         self._ctl_seal = self.auth.bind(self.keys.name, b"", "ctl") if self.auth is not None else None
         self._tx_seal: Seal | None = None
         self.ctl_rejected: dict[str, int] = {}
+        self.status_unreadable = 0  # status messages (unsealed) the leader's wait_start could not read
         self._nonce = secrets.token_bytes(NONCE_LEN)  # used when this process leads the start
         self.out: Path | None = args.out
         self.runs_dir: Path | None = getattr(args, "runs_dir", None)
@@ -144,7 +145,6 @@ class Node:
         self.run_id: str | None = None
         self.stop = threading.Event()
         self.signalled = threading.Event()  # a stop signal (not the leader's stop message)
-        self.status_unreadable = 0  # status messages the leader could not read while waiting for readiness
         # the start's epoch in this host's clock (the slave sets one that uses its offset estimate)
         self.local_epoch: Callable[[float, str], float] = lambda epoch, leader: epoch
         self.start_d_sm: int | None = None  # a leading operator puts its playout delay in the start
@@ -289,7 +289,7 @@ class Node:
                     m = msgpack.unpackb(s.payload.to_bytes())
                     if m.get("state") == "ready":
                         ready.add(m.get("role"))
-                except Exception:  # noqa: BLE001 - a bad status never ends the wait; counted
+                except Exception:  # noqa: BLE001 - anyone may put there: counted, never raised into Zenoh
                     self.status_unreadable += 1
             sub = self.session.declare_subscriber(f"{self.keys.prefix}/status/*", on_status)
         try:
@@ -310,6 +310,26 @@ class Node:
         finally:
             if sub is not None:
                 sub.undeclare()
+
+    def tick_events(self, n: int, ticker: Any, tracker: ClockTracker) -> bool:
+        """Once per tick: this host's wall-clock steps (the ticks run on CLOCK_MONOTONIC), the clock
+        estimator's re-basings after a step of either clock, and the peers' liveness changes, each
+        recorded as an event at step n. True when the offset re-based: the caller re-applies it."""
+        for ev in ticker.drain_events():
+            self.event("wall_clock_step", f"{ev['step_s']:+.3f} s", n=n)
+        stepped = False
+        for ev in tracker.drain_events():
+            self.event("clock_step", f"{ev['step_s']:+.3f} s ({ev['cause']} clock)", n=n)
+            stepped = True
+        for ev in self.liveness.drain_events():  # peer_seen / peer_lost / peer_back
+            if ev["kind"] != "peer_seen":
+                self.event(ev["kind"], ev["role"], n=n)
+        return stepped
+
+    def peer_alive(self, peers: tuple[str, ...]) -> bool | None:
+        """False when a peer's liveliness token is gone (the supervisor then holds at once), else None
+        (unknown or alive: the samples decide)."""
+        return False if any(self.liveness.alive(r) is False for r in peers) else None
 
     def _started(self, st: Start | None) -> None:
         """The run's id, and its folder: DIR/<run-id>/ under --runs-dir (a stem of our own in it), or
@@ -352,7 +372,7 @@ class Node:
         self.signalled.wait(s)
 
     def open_telemetry(self) -> None:
-        """The telemetry publisher (shared/telemetry.py): one message about every 50 ms whatever Ts."""
+        """The telemetry publisher (shared/runtime/telemetry.py): one message about every 50 ms whatever Ts."""
         if self.args.no_telemetry:
             return
         self.telem = TelemetryPublisher(self.session, telemetry_key(self.keys.prefix, self.role), self.role,
@@ -561,6 +581,27 @@ def run_role(role: str, args: argparse.Namespace, body: Callable[[Node], int]) -
         node.close()
 
 
+def take_due(worker: PlayoutWorker, n: int, d: int, fields: tuple[str, ...]) -> tuple[np.ndarray | None, float, int]:
+    """The peer's sample due at tick n (step k = n - d: played out at the constant delay h = d Ts) as
+    the vector of its `fields`, its reconstructed one-way delay (NaN when none), and how many samples
+    came late since the last tick. Before k = 1: the zero initial conditions both ends know. None:
+    not there at its tick (the supervisor conceals, then holds). The operator's and the slave's loops
+    both take their samples here."""
+    j = n - d
+    delay = float("nan")
+    vec: np.ndarray | None
+    if j <= 0:
+        vec = np.zeros(len(fields))
+    else:
+        got = worker.take(j)
+        vec = None
+        if got is not None:
+            s = got.sample
+            vec = np.array([getattr(s, f) for f in fields])
+            delay = got.delay
+    return vec, delay, len(worker.drain_late())
+
+
 def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:
     """The constant playout delay in samples: --playout-h, else the scenario's delay."""
     h = args.playout_h if args.playout_h is not None else default_h
@@ -662,7 +703,7 @@ class SubscribedWorker:
 
 class PlayoutWorker:
     """Subscribes to a sample stream, decodes (counting rejects), type-checks and pushes every
-    sample into a step-indexed Mailbox (shared/playout.py); the consumer's tick takes k = n - d.
+    sample into a step-indexed Mailbox (shared/core/playout.py); the consumer's tick takes k = n - d.
     No thread of its own: the Zenoh callback and take() share one lock, and both stamp their time
     inside it, so "arrived after the tick" and "not there at the take" are the same event."""
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -23,6 +22,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from ..runtime.procs import stop_process
 
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
 
@@ -51,9 +52,9 @@ def _proc_cpu_s(pid: int) -> float | None:
 def run_sessions(n: int, scenario: str, duration: float, folder: Path, extra: list[str] | None = None,
                  timeout: float = 300.0) -> dict[str, Any]:
     """n sessions of `scenario` on one router; one dict per session from its summary."""
-    from .auth import keygen
+    from ..core.auth import keygen
+    from ..core.scenario import load
     from .orchestrate import free_port
-    from .scenario import load
     from .summary import assemble
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -95,13 +96,7 @@ def run_sessions(n: int, scenario: str, duration: float, folder: Path, extra: li
         router_cpu = _proc_cpu_s(router.pid)
     finally:
         for _, p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_process(p, 10)
         for f in logs:
             f.close()
     scen = replace(load(scenario), duration=duration)
