@@ -31,6 +31,7 @@ DEPLOY = REPO / "deploy"
 NAME = "sec"
 N = 20  # puts per (sender, key)
 ROLES = ("operator", "channel", "slave", "viewer")
+SERVERS = ("operator", "channel", "slave")  # each serves teleop/<name>/results/<own role>/** (issue 13)
 
 
 @pytest.fixture(scope="module")
@@ -260,6 +261,92 @@ def test_clock_queries_through_acl(certs: Path, router: str) -> None:
     rtts = [(t4 - t1) - (t3 - t2) for t1, t2, t3, t4 in ok]
     print(f"\nclock via mTLS router: operator->slave rtt min {min(rtts) * 1e6:.0f} us; viewer query refused; "
           f"impersonated channel clock unreachable")
+
+
+# --------------------------------------------------------------------------------------- telemetry
+def test_telemetry_reaches_a_remote_monitor_by_exact_key(certs: Path, router: str) -> None:
+    """The monitor on a monitoring host (viewer certificate) subscribes to teleop/<name>/telemetry/<role>
+    by exact key: it gets each role's own telemetry and nothing a role puts on another role's key.
+    A second viewer session subscribed only to the wildcard teleop/<name>/** is printed for the record
+    (deploy/README.md: the router does not pass a wildcard subscription on to the publishers)."""
+    inbox = Inbox()
+    with open_session(client_opts(certs, router, "viewer"), "viewer") as viewer, \
+            open_session(client_opts(certs, router, "viewer"), "viewer-wildcard") as wild, \
+            open_session(client_opts(certs, router, "operator"), "operator") as operator, \
+            open_session(client_opts(certs, router, "channel"), "channel") as channel, \
+            open_session(client_opts(certs, router, "slave"), "slave") as slave:
+        subs = [viewer.declare_subscriber(f"teleop/{NAME}/telemetry/{r}", inbox.cb("viewer")) for r in SERVERS]
+        subs.append(wild.declare_subscriber(f"teleop/{NAME}/**", inbox.cb("wildcard")))
+        time.sleep(0.5)
+        pubs = {(s, r): sess.declare_publisher(f"teleop/{NAME}/telemetry/{r}")
+                for s, sess in (("operator", operator), ("channel", channel), ("slave", slave)) for r in SERVERS}
+        for _ in range(N):
+            for (s, _r), pub in pubs.items():
+                pub.put(s.encode())
+        assert wait_for(lambda: all(inbox.total("viewer", f"teleop/{NAME}/telemetry/{r}", r) >= N for r in SERVERS))
+        time.sleep(0.3)
+        for x in [*subs, *pubs.values()]:
+            x.undeclare()
+    got = {(k.rsplit("/", 1)[1], snd): n for (w, k, snd), n in inbox.counts.items() if w == "viewer"}
+    wildcard = {(k.rsplit("/", 1)[1], snd): n for (w, k, snd), n in inbox.counts.items() if w == "wildcard"}
+    print(f"\ntelemetry at the viewer by exact key (key, sender): {got}; by wildcard only: {wildcard or 'nothing'}")
+    assert got == {(r, r): N for r in SERVERS}
+
+
+# ----------------------------------------------------------------------------------------- results
+QUERIERS = {"viewer", "operator"}  # may query teleop/<name>/results/** and receive the replies
+
+
+def test_results_queries_through_acl(certs: Path, router: str) -> None:
+    """Every process role declares a results queryable for EVERY role (its own and the two others);
+    only the one on its own key is routed to. Its own queryable also answers a wide query with a
+    forged reply on another role's key, which the router drops (ingress reply). Each of the four
+    roles then queries each role's results and all of them at once; replies a session gets from its
+    own queryables (in-process, outside access control) are left out."""
+    sessions: dict[str, zenoh.Session] = {}
+    queryables = []
+
+    def serve(server: str, target: str):
+        def on_query(q: zenoh.Query) -> None:
+            q.reply(f"teleop/{NAME}/results/{target}/run1/summary", f"{server}".encode())
+            if target == server and str(q.key_expr) == f"teleop/{NAME}/results/**":
+                for other in SERVERS:
+                    if other != server:  # a reply on another role's results key: dropped by the router
+                        q.reply(f"teleop/{NAME}/results/{other}/run1/forged", f"{server}".encode())
+        return on_query
+
+    def ask(who: str, key: str) -> set[tuple[str, str]]:
+        got = set()
+        for r in sessions[who].get(key, timeout=2.0):
+            if r.ok is not None:
+                got.add((str(r.ok.key_expr).split("/", 3)[3], r.ok.payload.to_bytes().decode()))
+        return {(k, snd) for k, snd in got if snd != who}
+
+    try:
+        for role in ROLES:
+            sessions[role] = open_session(client_opts(certs, router, role), role)
+        for server in SERVERS:
+            for target in SERVERS:
+                queryables.append(sessions[server].declare_queryable(f"teleop/{NAME}/results/{target}/**",
+                                                                     serve(server, target)))
+        time.sleep(0.5)
+        got = {(who, what): ask(who, f"teleop/{NAME}/results/{what}")
+               for who in ROLES for what in (*[f"{r}/**" for r in SERVERS], "**")}
+    finally:
+        for q in queryables:
+            q.undeclare()
+        for s in sessions.values():
+            s.close()
+    expected = {}
+    for who in ROLES:
+        for what in (*[f"{r}/**" for r in SERVERS], "**"):
+            targets = SERVERS if what == "**" else (what.split("/")[0],)
+            expected[(who, what)] = ({(f"{r}/run1/summary", r) for r in targets if r != who}
+                                     if who in QUERIERS else set())
+    print("\nresults queries through the ACL (querier, key -> replies as key<-server):")
+    for (who, what), replies in sorted(got.items()):
+        print(f"  {who:8s} results/{what:12s} -> " + (", ".join(f"{k}<-{s}" for k, s in sorted(replies)) or "-"))
+    assert got == expected
 
 
 # -------------------------------------------------------------------------------------- netns
