@@ -159,12 +159,12 @@ class SlaveRun(RoleRun):
         node, n_done, st, tr = self.node, self.n_done, self.rx.buf, self.tr
         node.publish_status(state="done", n=n_done)
         node.write_result(self.result(), self.traces())
-        err = tr["x_s"][:n_done] - tr["x_m_rx"][:n_done]  # against the master's position as played out (t - h)
+        err = tr["x_s"][:n_done] - tr["x_m_pred"][:n_done]  # against its reference: the master predicted to now
         err = err[np.isfinite(err)]
         u = tr["u_s"][:n_done]
         node.journal_end(f"{n_done} of {self.N} steps; master samples played out {st.taken_ok}, late {st.late}, "
                          f"lost {st.lost}, concealed {self.side.sup.concealed}, holds {self.side.sup.holds}; rms "
-                         f"x_s - x_m(t-h) {1e3 * float(np.sqrt(np.mean(err ** 2))) if err.size else float('nan'):.1f} "
+                         f"x_s - x_m_pred {1e3 * float(np.sqrt(np.mean(err ** 2))) if err.size else float('nan'):.1f} "
                          f"mm, max |u_s| {float(np.max(np.abs(u))) if n_done else 0.0:.2f} N; missed deadlines "
                          f"{self.ticker.stats.missed}")
         if n_done != self.N:
