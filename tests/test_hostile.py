@@ -344,6 +344,8 @@ def _node(role: str, auth):
     n._ctl_seal = auth.bind("ctl", b"", "ctl") if auth is not None else None
     n._tx_seal, n._start, n.ctl_rejected = None, None, {}
     n._start_ev, n.stop = threading.Event(), threading.Event()
+    n.args = _t.SimpleNamespace(skip_run=[])  # what Node.__init__ sets that _ctl reads
+    n.local_epoch = lambda epoch, leader: epoch
     return n
 
 

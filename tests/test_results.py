@@ -137,7 +137,9 @@ def _free_port() -> int:
 def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout: float = 60) -> None:
     end = time.time() + timeout
     while text not in (path.read_text() if path.exists() else ""):
-        assert proc.poll() is None and time.time() < end, path.read_text() if path.exists() else "(no log)"
+        if proc.poll() is not None or time.time() > end:
+            logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(path.parent.glob("*.log")))
+            raise AssertionError(f"{path.name}: no {text!r} (exit {proc.poll()})\n{logs}")
         time.sleep(0.1)
 
 
