@@ -733,7 +733,10 @@ class DGPC:
 
         x_m, v_m, F_h_prev, F_ef_prev: the latest master sample (state at m0 = n - d and the inputs of
         step m0 - 1). Slave placement: x_s = x_s(n), F_e_meas = F_e(n); the operator placement
-        uses step_operator. target: see _solve (the supervisor's hold and resume references)."""
+        uses step_operator. target: see _solve (the supervisor's hold and resume references).
+
+        Long because the fast path inlines _master_sample_fast, the F_e push, _solve_fast and the
+        actuator limits on purpose: a step costs a few us and each call ~0.1 us."""
         if target is not None or not self._plain:
             target = self._with_force_prediction(float(F_h_prev), target)
             return self._step_general(x_m, v_m, F_h_prev, F_ef_prev, x_s, F_e_meas, target)
@@ -980,7 +983,10 @@ class DGPC:
         """_solve as the linear map: dw = g @ z (and x_m_pred = E_now @ z), z read from the
         registers; then the same Pi-free inversion, limits, anti-windup and register shifts.
         xv = (x_m, v_m) of the sample just loaded with the history rebuilt: the master part in state
-        form (DGPCDesign._build_linear_map: S_err, S_now over z_sf), as step() takes it."""
+        form (DGPCDesign._build_linear_map: S_err, S_now over z_sf), as step() takes it.
+
+        Long because it is inlined on purpose for speed (a step costs a few us, each call ~0.1 us):
+        the branches, limits and register shifts stay in one frame."""
         if self._lazy is not None:
             self._materialize()
         ym0, ym1, ym2, um0, um1, fh, _, vh, wp, dwp = self._sm.tolist()
