@@ -98,9 +98,24 @@ class DGPCDesign:
         c = self.cfg
         c.validate()
         self.model_params.validate()
-        d, Hw, Hp, Hu = c.d, c.Hw, c.Hp, c.Hu
-        self.rows = np.arange(Hw, Hp + 1)
-        Np = len(self.rows)
+        self.rows = np.arange(c.Hw, c.Hp + 1)
+        self._build_models()
+        self._build_slave_prediction()
+        self._build_master_prediction()
+        self._build_gains()
+        if c.placement == "operator" and c.d > 0:
+            self._build_fe_estimator()
+        # The controller's registers (DGPC.REGS, newest first) and the run-time linear map over them.
+        d = c.d
+        self.reg_sizes = {"ym": 3, "um": 2, "fh": 1, "fef": 1, "fe": self.fe_len, "yhat": max(3, 2 * d + 1),
+                          "vhat": 1, "wprev": 1, "dwprev": 1, "us": 2 * d if c.placement == "operator" else 0}
+        self._build_linear_map()
+
+    def _build_models(self) -> None:
+        """The sampled master (1), the nominal global slave (4), the internal model (11) and the
+        CARIMA (14)-(15) of both with their Diophantine solutions (21)-(24)."""
+        c = self.cfg
+        d, Hp = c.d, c.Hp
         self.master = DiscreteMech.from_params(self.model_params.master, c.Ts)
         # one master step backwards, for rebuilding the history from a sample's state (bumpless)
         self.master_Ainv = np.linalg.inv(self.master.Ad)
@@ -112,7 +127,10 @@ class DGPCDesign:
         self.dio_s = solve_diophantine(self.A_s, self.B_s, Hp)      # (23)-(24)
         self.dio_m = solve_diophantine(self.A_m, self.B_m, d + Hp)  # (21)-(22), C = 1
 
-        # Slave predictions (25) -> (28): Y_s = G_s w~ + I_2.
+    def _build_slave_prediction(self) -> None:
+        """Slave predictions (25) -> (28): Y_s = G_s w~ + I_2."""
+        Hu = self.cfg.Hu
+        Np = len(self.rows)
         self.Gs = np.zeros((Np, Hu))
         self.Fs = np.zeros((Np, 3))
         self.Hs = np.zeros(Np)
@@ -125,8 +143,10 @@ class DGPCDesign:
                 raise ArithmeticError("slave H_j expected of degree 0 for the double integrator")
             self.Hs[r] = self.dio_s.H[j - 1][0]
 
-        # Master predictions (26) -> (27). Row 0 is i = d (the master "now", logged as x_m_pred),
-        # the following rows are i = d + Hw .. d + Hp.
+    def _build_master_prediction(self) -> None:
+        """Master predictions (26) -> (27). Row 0 is i = d (the master "now", logged as x_m_pred),
+        the following rows are i = d + Hw .. d + Hp."""
+        d, Hp = self.cfg.d, self.cfg.Hp
         self.m_rows = np.concatenate([[d], d + self.rows])
         nm = len(self.m_rows)
         gm = self.dio_m.G[d + Hp - 1]  # step-response coefficients, shared by every G_mj
@@ -148,6 +168,11 @@ class DGPCDesign:
         self.fe_len = 2 * d + 1
         self.fe_idx = np.clip(2 * d - np.arange(d + Hp), 0, None)
 
+    def _build_gains(self) -> None:
+        """The coupling G_m (27), Theta = G_s + G_m, K_opt (29) and its first row k_dgpc (30)."""
+        c = self.cfg
+        d, Hp, Hu = c.d, c.Hp, c.Hu
+        Np = len(self.rows)
         # Coupling G_m (27): future F_e(n+1 .. n+nc) depends on the moves when Hp > d + 1.
         self.nc = max(0, Hp - 1 - d)
         self.Gm = np.zeros((Np, Hu))
@@ -159,26 +184,21 @@ class DGPCDesign:
         self.K_opt = np.linalg.solve(self.Theta.T @ Qm @ self.Theta + Rm, self.Theta.T @ Qm)  # (29)
         self.k_dgpc = self.K_opt[0].copy()  # (30)
 
-        # Eqs. (9)-(10) for the operator placement: F_e(n-2d+i), i = 1..2d, from X_s(n-2d) and
-        # u_s(n-2d .. n-1) through the nominal global-slave model.
-        if c.placement == "operator" and d > 0:
-            Ad, Bd = self.slave_nominal.Ad, self.slave_nominal.Bd[:, 0]
-            ce = np.array([self.model_params.env.K, self.model_params.env.B])
-            n2 = 2 * d
-            self.est_phi = np.zeros((n2, 2))
-            self.est_psi = np.zeros((n2, n2))  # columns: u register newest first, u(n-1) .. u(n-2d)
-            powers = [np.eye(2)]
-            for _ in range(n2):
-                powers.append(Ad @ powers[-1])
-            for i in range(1, n2 + 1):
-                self.est_phi[i - 1] = ce @ powers[i]
-                for cc in range(i):  # u(n-2d+cc) -> register index 2d-1-cc
-                    self.est_psi[i - 1, n2 - 1 - cc] = ce @ (powers[i - 1 - cc] @ Bd)
-
-        # The controller's registers (DGPC.REGS, newest first) and the run-time linear map over them.
-        self.reg_sizes = {"ym": 3, "um": 2, "fh": 1, "fef": 1, "fe": self.fe_len, "yhat": max(3, 2 * d + 1),
-                          "vhat": 1, "wprev": 1, "dwprev": 1, "us": 2 * d if c.placement == "operator" else 0}
-        self._build_linear_map()
+    def _build_fe_estimator(self) -> None:
+        """Eqs. (9)-(10) for the operator placement: F_e(n-2d+i), i = 1..2d, from X_s(n-2d) and
+        u_s(n-2d .. n-1) through the nominal global-slave model."""
+        Ad, Bd = self.slave_nominal.Ad, self.slave_nominal.Bd[:, 0]
+        ce = np.array([self.model_params.env.K, self.model_params.env.B])
+        n2 = 2 * self.cfg.d
+        self.est_phi = np.zeros((n2, 2))
+        self.est_psi = np.zeros((n2, n2))  # columns: u register newest first, u(n-1) .. u(n-2d)
+        powers = [np.eye(2)]
+        for _ in range(n2):
+            powers.append(Ad @ powers[-1])
+        for i in range(1, n2 + 1):
+            self.est_phi[i - 1] = ce @ powers[i]
+            for cc in range(i):  # u(n-2d+cc) -> register index 2d-1-cc
+                self.est_psi[i - 1, n2 - 1 - cc] = ce @ (powers[i - 1 - cc] @ Bd)
 
     # ---- the run-time linear map (issue 9, item 2) -----------------------------------------------
     def _build_linear_map(self) -> None:
@@ -206,6 +226,19 @@ class DGPCDesign:
             i += self.reg_sizes[name]
         off["e"] = i
         nz = i + 1
+        Ym, Ys = self._register_form(off, nz)
+        self.z_offsets = off
+        self.z_size = nz
+        self.E_now = Ym[0].copy()
+        self.E_err = Ym[1:] - Ys
+        self.g = self.linear_row(self.k_dgpc)
+        Sm = self._state_form(off, nz, Ym, Ys)
+        self._check_forms_agree(off, nz, Ym, Sm)
+        self._build_run_time_window(off)
+
+    def _register_form(self, off: dict[str, int], nz: int) -> tuple[np.ndarray, np.ndarray]:
+        """The master (Ym, rows i = d, d + Hw .. d + Hp) and slave (Ys, rows j = Hw..Hp) free
+        responses as matrices over z."""
         nm, Np = len(self.m_rows), len(self.rows)
         # master: ym_all = Fm ym + Hm (um0 - um1) + Gm_known dU, dU = diff(U, prepend=um0),
         # U_c = F_h - F_e[fe_idx[c]]  =>  sum_c U_c (G_c - G_{c+1}) - G_0 um0, with sum_c (G_c - G_{c+1}) = G_0
@@ -228,22 +261,22 @@ class DGPCDesign:
         Ys[:, off["yhat"] : off["yhat"] + 3] = self.Fs
         Ys[:, off["dwprev"]] = self.Hs
         Ys[:, off["e"]] = 1.0
-        self.z_offsets = off
-        self.z_size = nz
-        self.E_now = Ym[0].copy()
-        self.E_err = Ym[1:] - Ys
-        self.g = self.linear_row(self.k_dgpc)
+        return Ym, Ys
 
-        # The state form: the same map with the history rebuilt from the sample (DGPC's default), as
-        # a matrix over z_sf = [x_m(m0), v_m(m0), z] (ym, um and fef columns zero). The registers are
-        # then y_m = Rx X_m(m0) + Ru u1, u_m = (u1, u1), and (26) is the state-space prediction
-        #     y_m(m0 + i) = A_m^i X_m(m0) + sum_c h_m(i - c) u_m(m0 + c),  u_m(m0 + c) = F_h - F_e[fe_idx[c]]
-        # (h_m the master's pulse response; the u1 terms cancel exactly). The run-time uses this form on
-        # that path: its coefficients come from A_m directly and are O(1), where F_m's grow like i^2
-        # (7e5 at d = 1000, weighing three nearly equal positions) and the Diophantine G_m carries 2e-9
-        # relative error at d = 1000. Against exact arithmetic along paper-1 the reference's dw is off
-        # by up to 1e-10 N of command, the state form by 2e-12 N; at Ts = 1 ms, d = 1000: 2e-3 N and
-        # 5e-9 N (tests/test_linear_map.py::test_both_paths_against_exact_arithmetic).
+    def _state_form(self, off: dict[str, int], nz: int, Ym: np.ndarray, Ys: np.ndarray) -> np.ndarray:
+        """The same map with the history rebuilt from the sample (DGPC's default): S_now, S_err over
+        z_sf = [x_m(m0), v_m(m0), z]; returns the master rows Sm.
+
+        The ym, um and fef columns are zero. The registers are then y_m = Rx X_m(m0) + Ru u1,
+        u_m = (u1, u1), and (26) is the state-space prediction
+            y_m(m0 + i) = A_m^i X_m(m0) + sum_c h_m(i - c) u_m(m0 + c),  u_m(m0 + c) = F_h - F_e[fe_idx[c]]
+        (h_m the master's pulse response; the u1 terms cancel exactly). The run-time uses this form on
+        that path: its coefficients come from A_m directly and are O(1), where F_m's grow like i^2
+        (7e5 at d = 1000, weighing three nearly equal positions) and the Diophantine G_m carries 2e-9
+        relative error at d = 1000. Against exact arithmetic along paper-1 the reference's dw is off
+        by up to 1e-10 N of command, the state form by 2e-12 N; at Ts = 1 ms, d = 1000: 2e-3 N and
+        5e-9 N (tests/test_linear_map.py::test_both_paths_against_exact_arithmetic)."""
+        nm, Np = len(self.m_rows), len(self.rows)
         hm = self.master.pulse_response(d_hp := self.cfg.d + self.cfg.Hp)
         sm = self.master.step_response(d_hp)
         Sm = np.zeros((nm, 2 + nz))
@@ -259,7 +292,11 @@ class DGPCDesign:
         Ss[:, 2:] = Ys
         self.S_now = Sm[0].copy()
         self.S_err = Sm[1:] - Ss
-        # the two forms agree on a rebuilt history (a check of both constructions)
+        return Sm
+
+    def _check_forms_agree(self, off: dict[str, int], nz: int, Ym: np.ndarray, Sm: np.ndarray) -> None:
+        """The register and the state form agree on a rebuilt history (a check of both constructions)."""
+        nm = len(self.m_rows)
         Ai, b = self.master_Ainv, self.master.Bd[:, 0]
         Ru = np.array([0.0, -(Ai @ b)[0], -((Ai + Ai @ Ai) @ b)[0]])
         Rx = np.vstack([[1.0, 0.0], Ai[0], (Ai @ Ai)[0]])
@@ -275,7 +312,8 @@ class DGPCDesign:
         if np.abs(Yr - Sm).max() > tol:
             raise ArithmeticError("linear map: the CARIMA (26) and the state-space master prediction disagree")
 
-        # the run-time rows: a window of the fe register (one matrix-vector product) and the scalars
+    def _build_run_time_window(self, off: dict[str, int]) -> None:
+        """The run-time rows: a window of the fe register (one matrix-vector product) and the scalars."""
         fe_all = np.vstack([self.E_now, self.E_err, self.S_now[2:], self.S_err[:, 2:]])
         fe_cols = np.flatnonzero(np.any(fe_all[:, off["fe"] : off["fe"] + self.fe_len] != 0.0, axis=0))
         self.lin_fe = (int(fe_cols[0]), int(fe_cols[-1]) + 1) if fe_cols.size else (0, 0)
