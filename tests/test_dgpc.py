@@ -326,3 +326,20 @@ def test_bad_configs_are_refused():
         DGPCConfig(R=0.0).validate()
     with pytest.raises(ValueError, match="Hw <= Hp"):
         DGPCConfig(Hw=12).validate()
+
+
+def test_design_declares_every_attribute_it_holds():
+    """DGPCDesign's class body lists what a design holds (issue 12): every attribute __post_init__ sets is
+    a declared field, and the derived ones stay out of the constructor and repr."""
+    import dataclasses
+
+    declared = {f.name for f in dataclasses.fields(DGPCDesign)}
+    p1 = builtin()["paper-1"]
+    seen: set[str] = set()
+    # slave placement, the operator's (est_*) and a coupled horizon (cp_*, Cm)
+    for cfg in (p1.dgpc, replace(p1.dgpc, placement="operator"), replace(p1.dgpc, Hp=40)):
+        seen |= set(vars(DGPCDesign(cfg, p1.model)))
+    assert seen == declared, (seen - declared, declared - seen)
+    init = {f.name for f in dataclasses.fields(DGPCDesign) if f.init}
+    assert init == {"cfg", "model_params"}
+    assert "K_opt" not in repr(DGPCDesign(p1.dgpc, p1.model))
