@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
@@ -159,13 +160,24 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .runtime.frontdoor import seconds
-
     p = Parser(prog="teleop", description="DGPC bilateral teleoperation over Zenoh")
     sub = p.add_subparsers(dest="cmd", required=True)  # subparsers are Parsers too
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(func=_cmd_scenarios)
+    _add_sim(sub)
+    _add_processes(sub)
+    _add_summarize(sub)
+    _add_tune(sub)
+    s = sub.add_parser("keygen", help="a new sample-authentication key file (for --sample-key)")
+    s.add_argument("path", type=Path)
+    s.set_defaults(func=_cmd_keygen)
+    _add_bench(sub)
+    return p
+
+
+def _add_sim(sub: argparse._SubParsersAction) -> None:
+    from .runtime.frontdoor import seconds
 
     s = sub.add_parser("sim", help="run a scenario offline (the paper reproduction)")
     s.add_argument("--scenario", default="paper-1", help="built-in name or TOML file (default paper-1)")
@@ -180,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-recording", action="store_true")
     s.set_defaults(func=_cmd_sim)
 
+
+def _add_processes(sub: argparse._SubParsersAction) -> None:
+    """operator, channel, slave, monitor, run, router: each module adds its own arguments."""
     from ..channel import emulator
     from ..operator import station
     from ..slave import robot
@@ -206,6 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     SessionOptions.add_arguments(s)
     s.set_defaults(func=_cmd_router)
 
+
+def _add_summarize(sub: argparse._SubParsersAction) -> None:
+    from .runtime.frontdoor import seconds
+    from .runtime.session import SessionOptions
+
     s = sub.add_parser("summarize", help="summary.json, figure and recording from the processes' results "
                                          "(files in DIR/parts, or fetched over Zenoh with --session)")
     s.add_argument("--out", type=Path, required=True,
@@ -225,32 +245,34 @@ def build_parser() -> argparse.ArgumentParser:
     SessionOptions.add_arguments(s)  # --session: how to reach the router (the viewer's certificate will do)
     s.set_defaults(func=_cmd_summarize)
 
-    def numbers(kind: type):
-        def parse(text: str) -> list:
-            try:
-                return [kind(x) for x in text.split(",") if x.strip()]
-            except ValueError:
-                raise argparse.ArgumentTypeError(f"{text!r}: a comma-separated list of {kind.__name__}s") from None
-        return parse
 
+def _numbers(kind: type) -> Callable[[str], list]:
+    """An argparse type: a comma-separated list of `kind`s."""
+    def parse(text: str) -> list:
+        try:
+            return [kind(x) for x in text.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: a comma-separated list of {kind.__name__}s") from None
+    return parse
+
+
+def _add_tune(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("tune", help="tuning map over (R, Hp, Hw, Hu) x delay and mass mismatch: poles, RMS / floor, "
                                     "max |u_s| (docs/tuning.md)")
     s.add_argument("--scenario", default="paper-1", help="base scenario (its plant, model, h, force, duration)")
-    s.add_argument("--R", type=numbers(float), help="move weights, comma-separated (default: tune.TuneGrid)")
-    s.add_argument("--Hp", type=numbers(int), help="prediction horizons")
-    s.add_argument("--Hw", type=numbers(int), help="first output rows of cost (20)")
-    s.add_argument("--Hu", type=numbers(int), help="control horizons (Hu < Hp is kept)")
-    s.add_argument("--delay-ratio", type=numbers(float), help="true delay / design delay h, both directions")
-    s.add_argument("--mass-ratio", type=numbers(float), help="true slave mass (and damping) / the model's")
+    s.add_argument("--R", type=_numbers(float), help="move weights, comma-separated (default: tune.TuneGrid)")
+    s.add_argument("--Hp", type=_numbers(int), help="prediction horizons")
+    s.add_argument("--Hw", type=_numbers(int), help="first output rows of cost (20)")
+    s.add_argument("--Hu", type=_numbers(int), help="control horizons (Hu < Hp is kept)")
+    s.add_argument("--delay-ratio", type=_numbers(float), help="true delay / design delay h, both directions")
+    s.add_argument("--mass-ratio", type=_numbers(float), help="true slave mass (and damping) / the model's")
     s.add_argument("--force", default=None, help="named force profile (default: the scenario's)")
     s.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     s.add_argument("--out", type=Path, default=Path("out/tune"), help="folder of tune.csv, tune.png, tune.json")
     s.set_defaults(func=_cmd_tune)
 
-    s = sub.add_parser("keygen", help="a new sample-authentication key file (for --sample-key)")
-    s.add_argument("path", type=Path)
-    s.set_defaults(func=_cmd_keygen)
 
+def _add_bench(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("bench", help="benchmarks: DGPC step, whole paper-1 run; --gaps: the offline gap sweep")
     s.add_argument("--repeat", type=int, default=20)
     s.add_argument("--gaps", action="store_true",
@@ -285,7 +307,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--periods", type=float, nargs="+", default=[0.05, 0.01, 0.001], help="--scaling: periods (s)")
     s.add_argument("--role-args", default="", help="--scaling: extra arguments for every role, e.g. '--realtime'")
     s.set_defaults(func=_cmd_bench)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
