@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import resource
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,13 +76,29 @@ def _same_faults(ref: Scenario, chs: list[dict]) -> object:
     return simulate(ref, check=False, channel=cfg, seed=int(chs[0]["seed"]), poles=False)
 
 
-def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: float | None = None,
-             run_info: dict | None = None, self_cpu_label: str = "orchestrator_and_router") -> dict:
-    """summary.json, figure.png and recording.rrd from parts/. Works on what a crash left: a missing
-    or checkpointed (partial) json, a missing npz, traces of different lengths; what could not be
-    used is listed under "missing" and the summary is then marked "partial": true. The channel's
-    instances (channel.json, channel-2.json, ...) are merged: counters summed, per-instance detail kept."""
-    parts = out / "parts"
+@dataclass
+class _Parts:
+    """What parts/ held: each process's json (None when missing or unreadable) and traces."""
+
+    op: dict | None
+    sl: dict | None
+    chs: list[dict]                  # the channel's instances
+    ch: dict | None                  # ... merged
+    orch: dict | None
+    top: dict[str, np.ndarray] | None
+    tsl: dict[str, np.ndarray] | None
+    missing: list[str]               # what could not be used (the summary's "missing", this list)
+
+    @property
+    def n_op(self) -> int:
+        return len(self.top["x_m"]) if self.top is not None and "x_m" in self.top else 0
+
+    @property
+    def n_sl(self) -> int:
+        return len(self.tsl["x_s"]) if self.tsl is not None and "x_s" in self.tsl else 0
+
+
+def _read_parts(parts: Path, channel: bool) -> _Parts:
     missing: list[str] = []
     op = _read_json(parts / "operator.json", missing)
     sl = _read_json(parts / "slave.json", missing)
@@ -95,12 +111,15 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     orch = _read_json(parts / "orchestrator.json", None)
     top = _read_npz(parts / "operator.npz", missing)
     tsl = _read_npz(parts / "slave.npz", missing)
-    n_op = len(top["x_m"]) if top is not None and "x_m" in top else 0
-    n_sl = len(tsl["x_s"]) if tsl is not None and "x_s" in tsl else 0
-    N = min(n_op, n_sl)  # steps both ends have
+    return _Parts(op, sl, chs, ch, orch, top, tsl, missing)
+
+
+def _tracking(P: _Parts, scen: Scenario, N: int, d_ms: int, d_sm: int
+              ) -> tuple[dict, np.ndarray | None, float | None]:
+    """The tracking metrics over the N steps both ends have, |x_s - x_s(offline)| per step, and the
+    largest difference to the offline run with the channel's own faults (None when not applicable)."""
+    top, tsl = P.top, P.tsl
     Ts = scen.Ts
-    d_ms = sl["d"] if sl is not None else scen.samples(scen.delay_ms)
-    d_sm = op["d"] if op is not None else scen.samples(scen.delay_sm)
     joint = {}
     if N:
         joint = {"x_m": top["x_m"][:N], "v_m": top["v_m"][:N], "F_h": top["F_h"][:N],
@@ -116,71 +135,111 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
         ref = replace(scen, duration=N * Ts, delay_ms=d_ms * Ts, delay_sm=d_sm * Ts)
         sim = simulate(ref, check=False, poles=False)  # only its x_s is compared
         diff = np.abs(joint["x_s"] - sim.traces["x_s"][:N])
-        faulted = _same_faults(ref, chs)
+        faulted = _same_faults(ref, P.chs)
         if faulted is not None:
             same_faults = float(np.max(np.abs(joint["x_s"] - faulted.traces["x_s"][:N])))
+    return tracking, diff, same_faults
 
-    def direction(rx_doc: dict | None, rx_key: str, tx_doc: dict | None, d: int, name: str) -> dict | None:
-        if rx_doc is None or tx_doc is None:
+
+def _get(doc: dict | None, *keys: str) -> object:
+    for k in keys:
+        if not isinstance(doc, dict):
             return None
-        try:
-            return _direction(rx_doc[rx_key], tx_doc["sent"], d, rx_doc["steps"],
-                              ch["directions"][name] if ch else None, sender_partial=bool(tx_doc.get("partial")))
-        except KeyError as e:
-            missing.append(f"{name} counts ({e} not in the receiver's json)")
-            return None
+        doc = doc.get(k)
+    return doc
 
-    def get(doc: dict | None, *keys: str) -> object:
-        for k in keys:
-            if not isinstance(doc, dict):
-                return None
-            doc = doc.get(k)
-        return doc
 
+def _direction_of(P: _Parts, rx_doc: dict | None, rx_key: str, tx_doc: dict | None, d: int, name: str
+                  ) -> dict | None:
+    if rx_doc is None or tx_doc is None:
+        return None
+    try:
+        return _direction(rx_doc[rx_key], tx_doc["sent"], d, rx_doc["steps"],
+                          P.ch["directions"][name] if P.ch else None, sender_partial=bool(tx_doc.get("partial")))
+    except KeyError as e:
+        P.missing.append(f"{name} counts ({e} not in the receiver's json)")
+        return None
+
+
+def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: float | None = None,
+             run_info: dict | None = None, self_cpu_label: str = "orchestrator_and_router") -> dict:
+    """summary.json, figure.png and recording.rrd from parts/. Works on what a crash left: a missing
+    or checkpointed (partial) json, a missing npz, traces of different lengths; what could not be
+    used is listed under "missing" and the summary is then marked "partial": true. The channel's
+    instances (channel.json, channel-2.json, ...) are merged: counters summed, per-instance detail kept."""
+    parts = out / "parts"
+    P = _read_parts(parts, channel)
+    op, sl, chs, missing = P.op, P.sl, P.chs, P.missing
+    n_op, n_sl = P.n_op, P.n_sl
+    N = min(n_op, n_sl)  # steps both ends have
+    d_ms = sl["d"] if sl is not None else scen.samples(scen.delay_ms)
+    d_sm = op["d"] if op is not None else scen.samples(scen.delay_sm)
+    tracking, diff, same_faults = _tracking(P, scen, N, d_ms, d_sm)
     partial_parts = [p for p, doc in (("operator", op), ("slave", sl)) if doc is not None and doc.get("partial")]
     partial_parts += [f"channel instance {c.get('instance', i + 1)}" for i, c in enumerate(chs) if c.get("partial")]
     expected = scen.steps
     short = [f"{r}: {n} of {expected} steps" for r, n in (("operator", n_op), ("slave", n_sl)) if n < expected]
-    u_s = tsl["u_s"] if tsl is not None and "u_s" in tsl else None
-    felt = top["F_e_felt"] if top is not None and "F_e_felt" in top else None
+    partial = bool(missing or partial_parts or short)  # before the directions add to missing, as always
     summary = {
-        "scenario": scen.name, "run_id": get(sl, "run_id") or get(op, "run_id"), "recording_id": rid, "steps": N,
-        "Ts_s": Ts,
-        "partial": bool(missing or partial_parts or short), "missing": missing, "partial_parts": partial_parts,
-        "short": short,
-        "h_ms_s": d_ms * Ts, "h_sm_s": d_sm * Ts,
-        "ms": direction(sl, "master_in", op, d_ms, "ms"),
-        "sm": direction(op, "feedback", sl, d_sm, "sm"),
+        "scenario": scen.name, "run_id": _get(sl, "run_id") or _get(op, "run_id"), "recording_id": rid,
+        "steps": N, "Ts_s": scen.Ts,
+        "partial": partial, "missing": missing, "partial_parts": partial_parts, "short": short,
+        "h_ms_s": d_ms * scen.Ts, "h_sm_s": d_sm * scen.Ts,
+        "ms": _direction_of(P, sl, "master_in", op, d_ms, "ms"),
+        "sm": _direction_of(P, op, "feedback", sl, d_sm, "sm"),
         **tracking,
         "max_abs_diff_vs_sim_m": float(diff.max()) if diff is not None else None,
         # the offline run with the channel's own seeded impairments (teleop sim --channel-config --seed)
         "max_abs_diff_vs_sim_same_faults_m": same_faults,
         "first_step_diff_over_1e-6": (int(np.argmax(diff > 1e-6)) if diff is not None and np.any(diff > 1e-6)
                                       else None),
-        "max_abs_u_s_N": _max_abs(u_s),
-        "max_abs_du_s_N": _max_abs(np.diff(u_s)) if u_s is not None else None,
-        "max_abs_F_e_felt_N": _max_abs(felt),
-        "supervisor": {"slave": get(sl, "supervisor"), "operator": get(op, "supervisor")},
-        "events": merge_events([op, sl, *chs, orch]),
-        "concealed": {"master_at_slave": get(sl, "concealed"), "slave_at_operator": get(op, "concealed")},
-        "loops": {"operator": get(op, "timing"), "slave": get(sl, "timing")},
-        "clock": {"slave_to_operator": get(sl, "clock"), "operator_to_slave": get(op, "clock")},
-        "cpu_s": {"operator": get(op, "cpu_s"), "slave": get(sl, "cpu_s"), "channel": ch["cpu_s"] if ch else None,
-                  self_cpu_label: _self_cpu()},  # `teleop run`'s own process, or `teleop summarize`'s
-        "checkpoints": {r: get(doc, "checkpoints") for r, doc in (("operator", op), ("slave", sl))},
-        # what --realtime got in each process ({"requested": False} without it; None: not recorded)
-        "realtime": {"operator": get(op, "realtime"), "slave": get(sl, "realtime"),
-                     "channel": get(chs[0], "realtime") if chs else None, "router": get(orch, "realtime")},
+        **_process_reports(P, self_cpu_label),
         "wall_s": wall_s,
         **(run_info or {}),  # teleop run: session_name, router_endpoint, sealed, key_id (attachable)
     }
-    if ch is not None and len(chs) > 1:
-        summary["channel_instances"] = ch["instances"]
+    if P.ch is not None and len(chs) > 1:
+        summary["channel_instances"] = P.ch["instances"]
     _write_summary(out, summary)
-    # the figure: every step either end has (the shorter trace padded with NaN)
-    n_fig = max(n_op, n_sl)
+    _figure(out, scen, P, d_ms, partial=summary["partial"])
+    summary["recording_source"], lost = _recording(out, parts, rid, P.top, P.tsl, scen.Ts)
+    missing.extend(lost)
+    summary["partial"] = bool(missing or partial_parts or short)
+    _write_summary(out, summary)
+    return summary
+
+
+def _process_reports(P: _Parts, self_cpu_label: str) -> dict:
+    """The summary's keys that gather what each process reported: command peaks, supervisor, events,
+    concealment, loop timing, clocks, CPU, checkpoints, real-time."""
+    op, sl, chs, orch = P.op, P.sl, P.chs, P.orch
+    u_s = P.tsl["u_s"] if P.tsl is not None and "u_s" in P.tsl else None
+    felt = P.top["F_e_felt"] if P.top is not None and "F_e_felt" in P.top else None
+    return {
+        "max_abs_u_s_N": _max_abs(u_s),
+        "max_abs_du_s_N": _max_abs(np.diff(u_s)) if u_s is not None else None,
+        "max_abs_F_e_felt_N": _max_abs(felt),
+        "supervisor": {"slave": _get(sl, "supervisor"), "operator": _get(op, "supervisor")},
+        "events": merge_events([op, sl, *chs, orch]),
+        "concealed": {"master_at_slave": _get(sl, "concealed"), "slave_at_operator": _get(op, "concealed")},
+        "loops": {"operator": _get(op, "timing"), "slave": _get(sl, "timing")},
+        "clock": {"slave_to_operator": _get(sl, "clock"), "operator_to_slave": _get(op, "clock")},
+        "cpu_s": {"operator": _get(op, "cpu_s"), "slave": _get(sl, "cpu_s"),
+                  "channel": P.ch["cpu_s"] if P.ch else None,
+                  self_cpu_label: _self_cpu()},  # `teleop run`'s own process, or `teleop summarize`'s
+        "checkpoints": {r: _get(doc, "checkpoints") for r, doc in (("operator", op), ("slave", sl))},
+        # what --realtime got in each process ({"requested": False} without it; None: not recorded)
+        "realtime": {"operator": _get(op, "realtime"), "slave": _get(sl, "realtime"),
+                     "channel": _get(chs[0], "realtime") if chs else None, "router": _get(orch, "realtime")},
+    }
+
+
+def _figure(out: Path, scen: Scenario, P: _Parts, d_ms: int, partial: bool) -> None:
+    """figure.png over every step either end has (the shorter trace padded with NaN); a failure is
+    listed under "missing", the summary is written anyway."""
+    Ts = scen.Ts
+    n_fig = max(P.n_op, P.n_sl)
     fig: dict[str, np.ndarray] = {}
-    for src, keys in ((top, ("x_m", "F_h", "F_e_felt")), (tsl, ("x_s", "F_e", "x_m_pred", "u_s"))):
+    for src, keys in ((P.top, ("x_m", "F_h", "F_e_felt")), (P.tsl, ("x_s", "F_e", "x_m_pred", "u_s"))):
         for k in keys:
             if src is not None and k in src:
                 fig[k] = _pad(src[k], n_fig)
@@ -192,15 +251,10 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
         from ..views.figure import make_figure
 
         make_figure(np.arange(n_fig) * Ts, fig, out / "figure.png",
-                    title=f"{scen.name}: distributed run over Zenoh" + (" (partial)" if summary["partial"] else ""),
+                    title=f"{scen.name}: distributed run over Zenoh" + (" (partial)" if partial else ""),
                     h=d_ms * Ts)
     except Exception as e:  # noqa: BLE001 - the summary must still be written
-        missing.append(f"figure.png ({e})")
-    summary["recording_source"], lost = _recording(out, parts, rid, top, tsl, Ts)
-    missing.extend(lost)
-    summary["partial"] = bool(missing or partial_parts or short)
-    _write_summary(out, summary)
-    return summary
+        P.missing.append(f"figure.png ({e})")
 
 
 def _write_summary(out: Path, summary: dict) -> None:
