@@ -21,7 +21,7 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from ..runtime.procs import stop_process
 
@@ -49,6 +49,51 @@ def _proc_cpu_s(pid: int) -> float | None:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class _Procs:
+    """The processes a benchmark started, with their logs (closed by stop)."""
+
+    def __init__(self, env: dict[str, str]):
+        self.env = env
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+        self.logs: list[IO[str]] = []
+
+    def start(self, tag: str, cmd: list[str], log: Path) -> subprocess.Popen:
+        f = open(log, "w")  # noqa: SIM115 - closed in stop
+        self.logs.append(f)
+        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=self.env)
+        self.procs.append((tag, p))
+        return p
+
+    def stop(self) -> None:
+        for _, p in self.procs:
+            stop_process(p, 10)
+        for f in self.logs:
+            f.close()
+
+
+def _wait_listening(router: subprocess.Popen, log: Path) -> None:
+    deadline = time.time() + 30
+    while "listening" not in log.read_text():
+        if router.poll() is not None or time.time() > deadline:
+            raise RuntimeError("router did not start: " + log.read_text())
+        time.sleep(0.1)
+
+
+def _session_row(s: dict[str, Any], rcs: dict[str, int], i: int) -> dict[str, Any]:
+    """What the scaling digest needs of session i's summary."""
+    ms, sm = s.get("ms") or {}, s.get("sm") or {}
+    loops = s.get("loops") or {}
+    return {
+        "exit_codes": {r: rcs.get(f"{r}{i}") for r in ("operator", "channel", "slave")},
+        "late": [ms.get("late"), sm.get("late")], "lost": [ms.get("lost"), sm.get("lost")],
+        "max_abs_diff_vs_sim_m": s.get("max_abs_diff_vs_sim_m"),
+        "period_error_p99_ms": {r: ((loops.get(r) or {}).get("period_error_ms") or {}).get("p99")
+                                for r in ("operator", "slave")},
+        "missed_deadlines": {r: (loops.get(r) or {}).get("missed_deadlines") for r in ("operator", "slave")},
+        "cpu_s": {r: (s.get("cpu_s") or {}).get(r) for r in ("operator", "slave", "channel")},
+    }
+
+
 def run_sessions(n: int, scenario: str, duration: float, folder: Path, extra: list[str] | None = None,
                  timeout: float = 300.0) -> dict[str, Any]:
     """n sessions of `scenario` on one router; one dict per session from its summary."""
@@ -63,57 +108,29 @@ def run_sessions(n: int, scenario: str, duration: float, folder: Path, extra: li
     if "--insecure" not in extra and "--sample-key" not in extra:  # sealed, as a deployment runs
         extra += ["--sample-key", str(keygen(folder / "sample.key"))]
     env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    procs: list[tuple[str, subprocess.Popen]] = []
-    logs = []
-
-    def start(tag: str, cmd: list[str], log: Path) -> subprocess.Popen:
-        f = open(log, "w")  # noqa: SIM115 - closed below
-        logs.append(f)
-        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-        procs.append((tag, p))
-        return p
-
+    ps = _Procs(env)
     router_cpu = None
     try:
-        router = start("router", CLI + ["router", "--listen", ep], folder / "router.log")
-        deadline = time.time() + 30
-        while "listening" not in (folder / "router.log").read_text():
-            if router.poll() is not None or time.time() > deadline:
-                raise RuntimeError("router did not start: " + (folder / "router.log").read_text())
-            time.sleep(0.1)
+        router = ps.start("router", CLI + ["router", "--listen", ep], folder / "router.log")
+        _wait_listening(router, folder / "router.log")
         for i in range(n):
             parts = folder / f"s{i}" / "parts"
             parts.mkdir(parents=True, exist_ok=True)
             common = ["--scenario", scenario, "--name", f"bench{i}", "--out", str(parts), "--mode", "client",
                       "--connect", ep, "--recording-id", f"bench-{i}", "--duration", str(duration), *extra]
             for role in ("slave", "channel", "operator"):
-                start(f"{role}{i}", CLI + [role, *common] + (["--lead"] if role == "operator" else []),
-                      parts / f"{role}.log")
+                ps.start(f"{role}{i}", CLI + [role, *common] + (["--lead"] if role == "operator" else []),
+                         parts / f"{role}.log")
         t_end = time.time() + timeout
         rcs = {}
-        for tag, p in procs[1:]:
+        for tag, p in ps.procs[1:]:
             rcs[tag] = p.wait(max(1.0, t_end - time.time()))
         router_cpu = _proc_cpu_s(router.pid)
     finally:
-        for _, p in procs:
-            stop_process(p, 10)
-        for f in logs:
-            f.close()
+        ps.stop()
     scen = replace(load(scenario), duration=duration)
-    sessions = []
-    for i in range(n):
-        s = assemble(folder / f"s{i}", scen, f"bench-{i}", channel=True)
-        ms, sm = s.get("ms") or {}, s.get("sm") or {}
-        loops = s.get("loops") or {}
-        sessions.append({
-            "exit_codes": {r: rcs.get(f"{r}{i}") for r in ("operator", "channel", "slave")},
-            "late": [ms.get("late"), sm.get("late")], "lost": [ms.get("lost"), sm.get("lost")],
-            "max_abs_diff_vs_sim_m": s.get("max_abs_diff_vs_sim_m"),
-            "period_error_p99_ms": {r: ((loops.get(r) or {}).get("period_error_ms") or {}).get("p99")
-                                    for r in ("operator", "slave")},
-            "missed_deadlines": {r: (loops.get(r) or {}).get("missed_deadlines") for r in ("operator", "slave")},
-            "cpu_s": {r: (s.get("cpu_s") or {}).get(r) for r in ("operator", "slave", "channel")},
-        })
+    sessions = [_session_row(assemble(folder / f"s{i}", scen, f"bench-{i}", channel=True), rcs, i)
+                for i in range(n)]
     return {"sessions": sessions, "router_cpu_s": router_cpu, "duration_s": duration, "Ts_s": scen.Ts}
 
 
