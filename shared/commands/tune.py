@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass, replace
 from itertools import product
 from multiprocessing import get_context
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,6 +50,11 @@ from ..core.dgpc import DGPCDesign
 from ..core.forces import ForceProfile
 from ..core.models import DiscreteMech
 from ..core.scenario import Scenario
+
+if TYPE_CHECKING:  # only for the annotations: matplotlib is imported when a heatmap is drawn
+    from matplotlib.axes import Axes
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
 
 PAPER_TUNINGS = {"paper-1": (5, 10, 6, 0.25), "paper-2": (5, 10, 6, 1.0)}  # (Hw, Hp, Hu, R), Q = 1
 
@@ -454,6 +460,41 @@ def _maps(res: TuneResult, Hw: int, Hu: int, cell: tuple[float, float]) -> tuple
     return nom, rho, worst, bad_nom, bad_all, bad_cell
 
 
+def _panel(fig: Figure, ax: Axes, Z: np.ndarray, bad: np.ndarray, title: str, norm: Normalize, cmap: str, *,
+           Rs: list[float], Hps: list[int], pair: tuple[int, int], b: dict | None, nom: np.ndarray,
+           fine: bool) -> None:
+    """One map of the heatmap over (R, H_p): the values (three decimals if fine), hatched bad cells,
+    the paper's tunings and b, the best nominal design of the grid; rows without a nominal value cut off."""
+    from matplotlib.patches import Rectangle
+
+    Hw, Hu = pair
+    im = ax.imshow(np.clip(Z, norm.vmin, norm.vmax), origin="lower", aspect="auto", cmap=cmap, norm=norm)
+    for i, j in zip(*np.nonzero(bad), strict=True):
+        ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="xx", edgecolor="0.3", lw=0))
+    for i in range(len(Hps)):
+        for j in range(len(Rs)):
+            if np.isfinite(Z[i, j]):
+                txt = f"{Z[i, j]:.3f}" if fine else (f"{Z[i, j]:.2f}" if Z[i, j] < 100 else ">99")
+                ax.text(j, i, txt, ha="center", va="center", fontsize=5.5)
+    for name, (hw, hp, hu, r) in PAPER_TUNINGS.items():
+        if (hw, hu) == (Hw, Hu) and hp in Hps and r in Rs:
+            x, y = Rs.index(r), Hps.index(hp)
+            ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor="r", lw=1.8))
+            ax.annotate(name, (x, y + 0.5), xytext=(0, 2), textcoords="offset points", ha="center",
+                        va="bottom", fontsize=7, color="r")
+    if b is not None and (b["Hw"], b["Hu"]) == (Hw, Hu):
+        ax.plot(Rs.index(b["R"]), Hps.index(b["Hp"]), marker="*", ms=12, mfc="none", mec="k", mew=1.2)
+    ax.set_xticks(range(len(Rs)), [f"{r:g}" for r in Rs], rotation=45)
+    ax.set_yticks(range(len(Hps)), [str(h) for h in Hps])
+    have = np.flatnonzero(np.isfinite(nom).any(axis=1))
+    if have.size:
+        ax.set_ylim(have[0] - 0.5, have[-1] + 0.5)
+    ax.set_xlabel("R")
+    ax.set_ylabel("$H_p$")
+    ax.set_title(title)
+    fig.colorbar(im, ax=ax, shrink=0.85)
+
+
 def heatmap(res: TuneResult, path: Path, pairs: list[tuple[int, int]]) -> None:
     """Per (H_w, H_u) of `pairs` a row of three maps over (R, H_p): RMS / floor at the nominal plant,
     the worst spectral radius over the mismatch grid, RMS / floor at one mismatch cell (paper-2's, delay
@@ -464,7 +505,6 @@ def heatmap(res: TuneResult, path: Path, pairs: list[tuple[int, int]]) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import LogNorm, TwoSlopeNorm
     from matplotlib.figure import Figure
-    from matplotlib.patches import Rectangle
 
     from ..views.figure import _STYLE
 
@@ -487,31 +527,8 @@ def heatmap(res: TuneResult, path: Path, pairs: list[tuple[int, int]]) -> None:
                       (worst, bad_cell, f"RMS / floor, delay x {cell[0]:g}, mass x {cell[1]:g}", LogNorm(1.0, 10.0),
                        "viridis_r"))
             for ax, (Z, bad, title, norm, cmap) in zip(row, panels, strict=True):
-                im = ax.imshow(np.clip(Z, norm.vmin, norm.vmax), origin="lower", aspect="auto", cmap=cmap, norm=norm)
-                for i, j in zip(*np.nonzero(bad), strict=True):
-                    ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="xx", edgecolor="0.3", lw=0))
-                for i in range(len(Hps)):
-                    for j in range(len(Rs)):
-                        if np.isfinite(Z[i, j]):
-                            txt = f"{Z[i, j]:.3f}" if Z is rho else (f"{Z[i, j]:.2f}" if Z[i, j] < 100 else ">99")
-                            ax.text(j, i, txt, ha="center", va="center", fontsize=5.5)
-                for name, (hw, hp, hu, r) in PAPER_TUNINGS.items():
-                    if (hw, hu) == (Hw, Hu) and hp in Hps and r in Rs:
-                        x, y = Rs.index(r), Hps.index(hp)
-                        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor="r", lw=1.8))
-                        ax.annotate(name, (x, y + 0.5), xytext=(0, 2), textcoords="offset points", ha="center",
-                                    va="bottom", fontsize=7, color="r")
-                if b is not None and (b["Hw"], b["Hu"]) == (Hw, Hu):
-                    ax.plot(Rs.index(b["R"]), Hps.index(b["Hp"]), marker="*", ms=12, mfc="none", mec="k", mew=1.2)
-                ax.set_xticks(range(len(Rs)), [f"{r:g}" for r in Rs], rotation=45)
-                ax.set_yticks(range(len(Hps)), [str(h) for h in Hps])
-                have = np.flatnonzero(np.isfinite(nom).any(axis=1))
-                if have.size:
-                    ax.set_ylim(have[0] - 0.5, have[-1] + 0.5)
-                ax.set_xlabel("R")
-                ax.set_ylabel("$H_p$")
-                ax.set_title(f"{title} ($H_w$ = {Hw}, $H_u$ = {Hu})")
-                fig.colorbar(im, ax=ax, shrink=0.85)
+                _panel(fig, ax, Z, bad, f"{title} ($H_w$ = {Hw}, $H_u$ = {Hu})", norm, cmap, Rs=Rs, Hps=Hps,
+                       pair=(Hw, Hu), b=b, nom=nom, fine=Z is rho)
         g = res.grid
         fig.suptitle(f"teleop tune: {res.scenario}, force '{res.force}', Q = 1, linear loop (limits off); mismatch "
                      f"grid: delay x {', '.join(f'{q:g}' for q in g.delay_ratio)}, slave mass (and damping) x "
