@@ -53,6 +53,59 @@ def _legend(ax: Axes) -> None:
                   frameon=False, borderaxespad=0.2, handlelength=2.4, columnspacing=1.2)
 
 
+def _positions(ax: Axes, t: np.ndarray, tr: dict[str, np.ndarray], h: float | None) -> None:
+    if "x_m" in tr:
+        ax.plot(t, tr["x_m"], color=MASTER, label="master $x_m$")
+    if "x_s" in tr:
+        ax.plot(t, tr["x_s"], color=SLAVE, label="slave $x_s$")
+    if "x_m_pred" in tr:
+        ax.plot(t, tr["x_m_pred"], color=PRED, ls="--", lw=1.2, label="prediction $\\hat{x}_m$")
+    if "x_m_delayed" in tr:
+        lab = f"delayed $x_m(t-{_fmt_s(h)})$" if h is not None else "delayed $x_m(t-h)$"
+        ax.plot(t, tr["x_m_delayed"], color=DELAYED, ls=":", lw=1.4, label=lab)
+    ax.set_ylabel("position (m)")
+
+
+def _forces(ax: Axes, t: np.ndarray, tr: dict[str, np.ndarray], h: float | None) -> None:
+    if "F_h" in tr:
+        ax.plot(t, tr["F_h"], color=MASTER, label="operator $F_h$")
+    if "F_e_felt" in tr:
+        ax.plot(t, tr["F_e_felt"], color=FELT, label="$F_e$ felt at operator")
+    if "F_e" in tr:
+        ax.plot(t, tr["F_e"], color=SLAVE, ls="--", lw=1.0, label="$F_e$ at slave")
+    ax.set_ylabel("force (N)")
+
+
+def _error(ax: Axes, t: np.ndarray, tr: dict[str, np.ndarray], h: float | None) -> None:
+    ax.plot(t, 1e3 * tr["error"], color=ERROR, label="$x_s - x_m$")
+    ax.axhline(0.0, color="k", lw=0.6, alpha=0.6)
+    ax.set_ylabel("tracking error (mm)")
+
+
+def _command(ax: Axes, t: np.ndarray, tr: dict[str, np.ndarray], h: float | None) -> None:
+    ax.plot(t, tr["u_s"], color=COMMAND, label="slave command $u_s$")
+    ax.set_ylabel("command (N)")
+
+
+# panel: (the traces that call for it, how it is drawn, its relative height), top to bottom
+_PANELS = {
+    "pos": (("x_m", "x_s", "x_m_pred", "x_m_delayed"), _positions, 1.5),
+    "force": (("F_h", "F_e_felt", "F_e"), _forces, 1.0),
+    "error": (("error",), _error, 1.0),
+    "cmd": (("u_s",), _command, 0.9),
+}
+
+
+def _checked_traces(t: np.ndarray, traces: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    tr = {k: np.asarray(v, dtype=float) for k, v in traces.items() if k in KEYS and v is not None}
+    for k, v in tr.items():
+        if v.shape != t.shape:
+            raise ValueError(f"trace {k!r} has shape {v.shape}, time has {t.shape}")
+    if "error" not in tr and "x_s" in tr and "x_m" in tr:
+        tr["error"] = tr["x_s"] - tr["x_m"]
+    return tr
+
+
 def make_figure(t: np.ndarray, traces: Mapping[str, np.ndarray], path: Path, title: str,
                 h: float | None = None) -> Figure:
     """Plot positions, forces felt at the operator and tracking error against time; save a 300 dpi PNG.
@@ -63,55 +116,19 @@ def make_figure(t: np.ndarray, traces: Mapping[str, np.ndarray], path: Path, tit
     Returns the Figure (for inspection in tests); the file is written to ``path``.
     """
     t = np.asarray(t, dtype=float)
-    tr = {k: np.asarray(v, dtype=float) for k, v in traces.items() if k in KEYS and v is not None}
-    for k, v in tr.items():
-        if v.shape != t.shape:
-            raise ValueError(f"trace {k!r} has shape {v.shape}, time has {t.shape}")
-    if "error" not in tr and "x_s" in tr and "x_m" in tr:
-        tr["error"] = tr["x_s"] - tr["x_m"]
-
-    panels = [name for name, keys in (
-        ("pos", ("x_m", "x_s", "x_m_pred", "x_m_delayed")),
-        ("force", ("F_h", "F_e_felt", "F_e")),
-        ("error", ("error",)),
-        ("cmd", ("u_s",)),
-    ) if any(k in tr for k in keys)]
+    tr = _checked_traces(t, traces)
+    panels = [name for name, (keys, _, _) in _PANELS.items() if any(k in tr for k in keys)]
     if not panels:
         raise ValueError(f"no plottable traces; expected some of {KEYS}")
 
     with mpl.rc_context(_STYLE):
-        heights = {"pos": 1.5, "force": 1.0, "error": 1.0, "cmd": 0.9}
+        heights = {name: height for name, (_, _, height) in _PANELS.items()}
         fig = Figure(figsize=(7.0, 1.2 + 1.9 * sum(heights[p] for p in panels)), layout="constrained")
         FigureCanvasAgg(fig)
         axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False,
                             gridspec_kw={"height_ratios": [heights[p] for p in panels]})[:, 0]
         for ax, panel in zip(axes, panels, strict=True):
-            if panel == "pos":
-                if "x_m" in tr:
-                    ax.plot(t, tr["x_m"], color=MASTER, label="master $x_m$")
-                if "x_s" in tr:
-                    ax.plot(t, tr["x_s"], color=SLAVE, label="slave $x_s$")
-                if "x_m_pred" in tr:
-                    ax.plot(t, tr["x_m_pred"], color=PRED, ls="--", lw=1.2, label="prediction $\\hat{x}_m$")
-                if "x_m_delayed" in tr:
-                    lab = f"delayed $x_m(t-{_fmt_s(h)})$" if h is not None else "delayed $x_m(t-h)$"
-                    ax.plot(t, tr["x_m_delayed"], color=DELAYED, ls=":", lw=1.4, label=lab)
-                ax.set_ylabel("position (m)")
-            elif panel == "force":
-                if "F_h" in tr:
-                    ax.plot(t, tr["F_h"], color=MASTER, label="operator $F_h$")
-                if "F_e_felt" in tr:
-                    ax.plot(t, tr["F_e_felt"], color=FELT, label="$F_e$ felt at operator")
-                if "F_e" in tr:
-                    ax.plot(t, tr["F_e"], color=SLAVE, ls="--", lw=1.0, label="$F_e$ at slave")
-                ax.set_ylabel("force (N)")
-            elif panel == "error":
-                ax.plot(t, 1e3 * tr["error"], color=ERROR, label="$x_s - x_m$")
-                ax.axhline(0.0, color="k", lw=0.6, alpha=0.6)
-                ax.set_ylabel("tracking error (mm)")
-            else:
-                ax.plot(t, tr["u_s"], color=COMMAND, label="slave command $u_s$")
-                ax.set_ylabel("command (N)")
+            _PANELS[panel][1](ax, t, tr, h)
             _legend(ax)
         axes[-1].set_xlabel("time (s)")
         if len(t):
