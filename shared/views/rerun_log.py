@@ -140,25 +140,9 @@ def _view(name: str, paths: Iterable[str], *, window_s: float | None,
 COUNTER_PATHS = tuple(f"/network/{d}/{c}" for d in DIRECTIONS for c in COUNTS)
 
 
-def blueprint(window_s: float | None = None, counters: Iterable[str] = (),
-              ranges: Mapping[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
-    """Viewer layout (docs/rerun.md): left the spatial scene over the scenario, metrics and events;
-    middle the physics (positions with the delayed master, forces, tracking error, control);
-    right the diagnostics (delay, samples held, the counters that moved, timing, clock, supervisor).
-
-    ``window_s``: show only the last ``window_s`` seconds before the time cursor (live use); None
-    shows the whole run. ``counters``: the counter paths to show (the monitor passes those that
-    moved, re-sending the blueprint when one starts to). ``ranges``: fixed y ranges by panel key
-    ("positions", "forces", "tracking", "u_s") where the scenario bounds them.
-    """
-    w = window_s
-    rg = dict(ranges or {})
-
-    def net(kind: str) -> list[str]:
-        return [f"/network/{d}/{kind}" for d in DIRECTIONS]
-
-    moved = [c for c in COUNTER_PATHS if c in set(counters)]
-    scene = rrb.Vertical(
+def _scene_column(rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
+    """Left: the spatial scene over the scenario, metrics and events."""
+    return rrb.Vertical(
         rrb.Spatial2DView(name="Scene [m]: master (top) and slave (bottom) rails", origin="/scene",
                           visual_bounds=rrb.VisualBounds2D(x_range=rg.get("scene_x", (-0.55, 0.55)),
                                                            y_range=(-0.3, 0.3))),
@@ -171,7 +155,11 @@ def blueprint(window_s: float | None = None, counters: Iterable[str] = (),
         row_shares=[3.0, 2.2, 1.3],
         name="Scene",
     )
-    physics = rrb.Vertical(
+
+
+def _physics_column(w: float | None, rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
+    """Middle: positions with the delayed master, forces, tracking error, control."""
+    return rrb.Vertical(
         _view("Positions [m]", ["/positions/x_m", "/positions/x_m_delayed", "/positions/x_s",
                                 "/positions/x_m_pred"], window_s=w, legend="LeftBottom", y=rg.get("positions")),
         _view("Forces [N]", ["/forces/F_h", "/forces/F_e", "/forces/F_e_felt"], window_s=w, legend="LeftBottom",
@@ -188,6 +176,15 @@ def blueprint(window_s: float | None = None, counters: Iterable[str] = (),
         row_shares=[3.0, 2.0, 2.0, 1.6],
         name="Teleoperation",
     )
+
+
+def _diagnostics_column(w: float | None, counters: Iterable[str]) -> rrb.Vertical:
+    """Right: delay, samples held, the counters that moved, timing, clock, supervisor."""
+
+    def net(kind: str) -> list[str]:
+        return [f"/network/{d}/{kind}" for d in DIRECTIONS]
+
+    moved = [c for c in COUNTER_PATHS if c in set(counters)]
     diag = [
         _view("One-way delay [s]", net("delay"), window_s=w, legend="LeftBottom"),
         _view("Jitter buffer: samples held", net("buffer_depth"), window_s=w, legend="LeftBottom"),
@@ -210,7 +207,25 @@ def blueprint(window_s: float | None = None, counters: Iterable[str] = (),
               ["/supervisor/slave_state", "/supervisor/operator_state"], window_s=w, legend="LeftTop",
               y=(-0.2, 3.2)),
     ]
-    diagnostics = rrb.Vertical(*diag, name="Network & timing")
+    return rrb.Vertical(*diag, name="Network & timing")
+
+
+def blueprint(window_s: float | None = None, counters: Iterable[str] = (),
+              ranges: Mapping[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
+    """Viewer layout (docs/rerun.md): left the spatial scene over the scenario, metrics and events;
+    middle the physics (positions with the delayed master, forces, tracking error, control);
+    right the diagnostics (delay, samples held, the counters that moved, timing, clock, supervisor).
+
+    ``window_s``: show only the last ``window_s`` seconds before the time cursor (live use); None
+    shows the whole run. ``counters``: the counter paths to show (the monitor passes those that
+    moved, re-sending the blueprint when one starts to). ``ranges``: fixed y ranges by panel key
+    ("positions", "forces", "tracking", "u_s") where the scenario bounds them.
+    """
+    w = window_s
+    rg = dict(ranges or {})
+    scene = _scene_column(rg)
+    physics = _physics_column(w, rg)
+    diagnostics = _diagnostics_column(w, counters)
     return rrb.Blueprint(
         rrb.Horizontal(scene, physics, diagnostics, column_shares=[2.2, 3.0, 2.0]),
         rrb.TimePanel(timeline=SIM_TIME, state="collapsed", play_state="following"),  # live: track newest
@@ -227,6 +242,26 @@ def default_rrd_path(recording_id: str, role: str | None = None) -> Path:
     """Headless fallback file; one per process so processes sharing a recording id don't overwrite."""
     base = Path(os.environ.get("TELEOP_RRD_DIR", "recordings"))
     return base / f"{recording_id}-{role or os.getpid()}.rrd"
+
+
+def _viewer_urls(rec: rr.RecordingStream, connect: str | None, spawn: bool, spawn_port: int) -> list[str]:
+    """The gRPC URLs to stream to: ``connect``, and the native viewer spawned on ``spawn_port``."""
+    urls: list[str] = []
+    if connect:
+        urls.append(connect)
+    if spawn:
+        if not _has_display():
+            raise RuntimeError(
+                "spawn=True but there is no display (DISPLAY/WAYLAND_DISPLAY unset): the viewer cannot start "
+                "and the data would be dropped. Use save=PATH, connect=URL or serve_web=True instead."
+            )
+        # Spawning is skipped if a viewer already listens on the port: processes can share it.
+        rr.spawn(port=spawn_port, connect=False, recording=rec, hide_welcome_screen=True,
+                 executable_path=_rerun_executable())
+        url = f"rerun+http://127.0.0.1:{spawn_port}/proxy"
+        if url not in urls:
+            urls.append(url)
+    return urls
 
 
 def open_recording(
@@ -259,22 +294,7 @@ def open_recording(
         save = Path(save)
         save.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(save))
-    urls: list[str] = []
-    if connect:
-        urls.append(connect)
-    if spawn:
-        if not _has_display():
-            raise RuntimeError(
-                "spawn=True but there is no display (DISPLAY/WAYLAND_DISPLAY unset): the viewer cannot start "
-                "and the data would be dropped. Use save=PATH, connect=URL or serve_web=True instead."
-            )
-        # Spawning is skipped if a viewer already listens on the port: processes can share it.
-        rr.spawn(port=spawn_port, connect=False, recording=rec, hide_welcome_screen=True,
-                 executable_path=_rerun_executable())
-        url = f"rerun+http://127.0.0.1:{spawn_port}/proxy"
-        if url not in urls:
-            urls.append(url)
-    sinks.extend(rr.GrpcSink(u) for u in urls)
+    sinks.extend(rr.GrpcSink(u) for u in _viewer_urls(rec, connect, spawn, spawn_port))
     web_url = None
     if serve_web:  # the rerun executable as a child: it honours bind (the SDK's web server does not)
         viewer = start_viewer("web", Path(log_dir or ".") / "viewer.log", bind=bind, grpc_port=grpc_port,
