@@ -292,6 +292,16 @@ def request_realtime(priority: int = 10, lock_memory: bool = True, threads: str 
         raise ValueError(f"threads must be 'process' or 'caller', got {threads!r}")
     out: dict[str, Any] = {"requested": True, "sched": None, "priority": None, "threads": threads,
                            "threads_set": 0, "mlockall": False, "mlock_flags": None, "errors": {}}
+    _set_fifo(out, priority, threads)
+    if lock_memory:
+        _lock_memory(out)
+    out["description"] = describe_realtime(out)
+    return out
+
+
+def _set_fifo(out: dict[str, Any], priority: int, threads: str) -> None:
+    """SCHED_FIFO at priority (clamped) for the caller or every thread; into out (sched, priority,
+    threads_set, threads_failed, errors["sched"])."""
     try:
         lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
         prio = min(max(int(priority), lo), hi)
@@ -318,26 +328,28 @@ def request_realtime(priority: int = 10, lock_memory: bool = True, threads: str 
     except (OSError, AttributeError, ValueError) as e:
         out["errors"]["sched"] = _why(e, "SCHED_FIFO")
         out["sched"] = _policy_name()
-    if lock_memory:
-        try:
-            soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
-            unlimited = _has_capability(_CAP_IPC_LOCK) or soft == resource.RLIM_INFINITY
-            flags = _MCL_CURRENT | _MCL_FUTURE if unlimited else _MCL_CURRENT
-            err = _mlockall(flags | _MCL_ONFAULT)
-            if err == errno.EINVAL:  # a kernel before 4.4: no MCL_ONFAULT
-                err = _mlockall(flags)
-            else:
-                flags |= _MCL_ONFAULT
-            if err == 0:
-                out["mlockall"] = True
-                out["mlock_flags"] = "|".join(n for b, n in ((_MCL_CURRENT, "MCL_CURRENT"), (_MCL_FUTURE, "MCL_FUTURE"),
-                                                              (_MCL_ONFAULT, "MCL_ONFAULT")) if flags & b)
-            else:
-                out["errors"]["mlockall"] = _why(OSError(err, os.strerror(err)), "mlockall", soft)
-        except (OSError, AttributeError, ValueError) as e:
-            out["errors"]["mlockall"] = _why(e, "mlockall")
-    out["description"] = describe_realtime(out)
-    return out
+
+
+def _lock_memory(out: dict[str, Any]) -> None:
+    """mlockall with MCL_FUTURE only when unlimited, MCL_ONFAULT when the kernel has it; into out
+    (mlockall, mlock_flags, errors["mlockall"])."""
+    try:
+        soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+        unlimited = _has_capability(_CAP_IPC_LOCK) or soft == resource.RLIM_INFINITY
+        flags = _MCL_CURRENT | _MCL_FUTURE if unlimited else _MCL_CURRENT
+        err = _mlockall(flags | _MCL_ONFAULT)
+        if err == errno.EINVAL:  # a kernel before 4.4: no MCL_ONFAULT
+            err = _mlockall(flags)
+        else:
+            flags |= _MCL_ONFAULT
+        if err == 0:
+            out["mlockall"] = True
+            out["mlock_flags"] = "|".join(n for b, n in ((_MCL_CURRENT, "MCL_CURRENT"), (_MCL_FUTURE, "MCL_FUTURE"),
+                                                          (_MCL_ONFAULT, "MCL_ONFAULT")) if flags & b)
+        else:
+            out["errors"]["mlockall"] = _why(OSError(err, os.strerror(err)), "mlockall", soft)
+    except (OSError, AttributeError, ValueError) as e:
+        out["errors"]["mlockall"] = _why(e, "mlockall")
 
 
 def _task_ids() -> list[int]:
