@@ -19,6 +19,7 @@ from ..shared.core.protocol import Decoder
 from ..shared.runtime.node import (
     ClockTracker,
     Node,
+    Start,
     SubscribedWorker,
     add_common_args,
     run_role,
@@ -153,33 +154,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(node: Node) -> int:
-    args, keys, scen = node.args, node.keys, node.scen
+    args, scen = node.args, node.scen
     cfg = load_channel_config(args.channel_config, scen.delay_ms, scen.delay_sm)
     node.install_signals()
-    dirs = {
-        "ms": Direction(node, "ms", keys.ms_tx, keys.ms_rx, cfg["ms"], args.seed, "operator"),
-        "sm": Direction(node, "sm", keys.sm_tx, keys.sm_rx, cfg["sm"], args.seed + 1, "slave"),
-    }
-    for d in dirs.values():
-        node.on_close(d.close)
-    for d in dirs.values():
-        d.tracker.sync(4)
+    dirs = _directions(node, cfg)
     start = node.wait_start()
     if start is None:
         print("teleop channel: no start message (is the leader running?)", file=sys.stderr)
         return 4
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-    for d in dirs.values():
-        d.tracker.sync(4)
-        d.update_offset()
-        d.tracker.start()
-    # outage windows are in each sender's clock; the epoch is in the operator's (or the local one)
-    if start.leader == "operator":
-        epoch_local = start.epoch - dirs["ms"].tracker.offset()
-    else:
-        epoch_local = start.epoch
-    dirs["ms"].imp.set_start_time(epoch_local + dirs["ms"].tracker.offset())
-    dirs["sm"].imp.set_start_time(epoch_local + dirs["sm"].tracker.offset())
+    epoch_local = _join(start, dirs)
     steps = min(scen.steps, start.steps)
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
     # the end and the outage windows follow from the epoch, so a channel started after it (restarted,
@@ -206,26 +190,65 @@ def _run(node: Node) -> int:
             d.update_offset()
         n = int((time.time() - epoch_local) / scen.Ts)
         if 0 <= n < steps:  # after the last step only the in-flight samples are forwarded
-            vals: dict[str, float] = {}  # telemetry.FIELDS["channel"]
-            errs: list[float] = []
-            for k, d in dirs.items():
-                with d.cv:
-                    vals[f"{k}_dropped"] = d.imp.dropped_loss + d.imp.dropped_outage
-                    vals[f"{k}_duplicated"] = d.imp.duplicated
-                    errs += d.errors[-20:]
-            # the channel's timing: how late it forwarded relative to the emulated release instant
-            if errs:
-                vals["forward_error_ms"] = 1e3 * max(errs)
-            node.log(n, vals)
+            node.log(n, _telemetry(dirs))
         node.publish_status(state="running", **{f"{k}_forwarded": d.imp.forwarded for k, d in dirs.items()})
         node.checkpoint(max(n, 0), result)
     node.write_result(result())
     node.publish_status(state="done")
+    node.journal_end(_counts_said(dirs))
+    return 0
+
+
+def _directions(node: Node, cfg: dict[str, ImpairmentConfig]) -> dict[str, Direction]:
+    """Both directions, closed with the node, their peer clocks synchronised once before the start."""
+    args, keys = node.args, node.keys
+    dirs = {
+        "ms": Direction(node, "ms", keys.ms_tx, keys.ms_rx, cfg["ms"], args.seed, "operator"),
+        "sm": Direction(node, "sm", keys.sm_tx, keys.sm_rx, cfg["sm"], args.seed + 1, "slave"),
+    }
+    for d in dirs.values():
+        node.on_close(d.close)
+    for d in dirs.values():
+        d.tracker.sync(4)
+    return dirs
+
+
+def _join(start: Start, dirs: dict[str, Direction]) -> float:
+    """Synchronise the clocks again, start tracking them and place the outage windows; the epoch in
+    the local clock."""
+    for d in dirs.values():
+        d.tracker.sync(4)
+        d.update_offset()
+        d.tracker.start()
+    # outage windows are in each sender's clock; the epoch is in the operator's (or the local one)
+    if start.leader == "operator":
+        epoch_local = start.epoch - dirs["ms"].tracker.offset()
+    else:
+        epoch_local = start.epoch
+    dirs["ms"].imp.set_start_time(epoch_local + dirs["ms"].tracker.offset())
+    dirs["sm"].imp.set_start_time(epoch_local + dirs["sm"].tracker.offset())
+    return epoch_local
+
+
+def _telemetry(dirs: dict[str, Direction]) -> dict[str, float]:
+    vals: dict[str, float] = {}  # telemetry.FIELDS["channel"]
+    errs: list[float] = []
+    for k, d in dirs.items():
+        with d.cv:
+            vals[f"{k}_dropped"] = d.imp.dropped_loss + d.imp.dropped_outage
+            vals[f"{k}_duplicated"] = d.imp.duplicated
+            errs += d.errors[-20:]
+    # the channel's timing: how late it forwarded relative to the emulated release instant
+    if errs:
+        vals["forward_error_ms"] = 1e3 * max(errs)
+    return vals
+
+
+def _counts_said(dirs: dict[str, Direction]) -> str:
     said = []
     for k, d in dirs.items():
         with d.cv:
             s = d.imp.stats()
         said.append(f"{k}: received {s['received']}, forwarded {s['forwarded']}, dropped "
                     f"{s['dropped_loss'] + s['dropped_outage']}, duplicated {s['duplicated']}")
-    node.journal_end("; ".join(said))
-    return 0
+    return "; ".join(said)
