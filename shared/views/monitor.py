@@ -302,9 +302,67 @@ def run(args: argparse.Namespace) -> int:
 
     from . import rerun_log as rl
 
-    out = args.out or (args.save.parent if args.save is not None else Path("."))
     rid = args.recording_id or f"teleop-{args.name}"
     rec = rr.RecordingStream(rl.APP_ID, recording_id=rid)
+    viewer = _set_sinks(args, rec, rid)
+    window = args.window  # None: the whole run (a cursor-relative window drew nothing live in the 0.41 web viewer)
+    roles = ("operator", "slave") + (() if args.direct else ("channel",))
+    try:
+        session = open_session(SessionOptions.from_args(args), "viewer")
+    except SessionError as e:
+        print(f"teleop monitor: {e}", file=sys.stderr)
+        rec.disconnect()
+        return 3
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda *_: stop.set())
+    inbox = _Inbox()
+    subs = _subscribe(session, keys, roles, inbox, args.direct)
+    mon = Monitor(rec, scen, roles, window)
+    print(f"teleop monitor: watching teleop/{args.name} (recording {rid})", file=sys.stderr, flush=True)
+    t_end = time.time() + (args.max_s if args.max_s is not None else scen.duration + 120.0)
+    status = session.declare_publisher(keys.status("monitor"))
+    try:
+        _watch(mon, inbox, status, roles, stop, t_end)
+    finally:
+        for s in subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+        mon.finish()
+        with contextlib.suppress(Exception):
+            session.close()
+        _report(mon, inbox)
+        _close_recording(args, rec, viewer, stop)
+    return 0
+
+
+def _watch(mon: Monitor, inbox: _Inbox, status: Any, roles: tuple[str, ...], stop: threading.Event,
+           t_end: float) -> None:
+    """Hand the inbox to the monitor every SEND_EVERY cycles until every role is done, t_end or a signal;
+    say "ready" every 5 cycles meanwhile."""
+    ready = msgpack.packb({"role": "monitor", "state": "ready"})
+    cycle = 0
+    while not stop.wait(CYCLE_S):
+        if cycle % 5 == 0:  # `teleop run` starts the run once the monitor is subscribed
+            with contextlib.suppress(Exception):
+                status.put(ready)
+        cycle += 1
+        if cycle % SEND_EVERY == 0:
+            mon.handle(inbox.take())
+        if set(roles) <= mon.done or time.time() > t_end:
+            break
+    mon.handle(inbox.take())
+
+
+def _set_sinks(args: argparse.Namespace, rec: Any, rid: str) -> Any:
+    """The recording's sinks: --save, the viewer started for --viewer / --serve-web (returned, or None),
+    --rerun-connect when reachable, else a file in the output folder. A viewer or URL that fails is
+    said on stderr and skipped."""
+    import rerun as rr
+
+    from . import rerun_log as rl
+
+    out = args.out or (args.save.parent if args.save is not None else Path("."))
     sinks: list[Any] = []
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
@@ -333,65 +391,41 @@ def run(args: argparse.Namespace) -> int:
         print(f"teleop monitor: no viewer and no file; saving to {path}", file=sys.stderr)
         sinks.append(rr.FileSink(path))
     rec.set_sinks(*sinks)
-    window = args.window  # None: the whole run (a cursor-relative window drew nothing live in the 0.41 web viewer)
-    roles = ("operator", "slave") + (() if args.direct else ("channel",))
-    try:
-        session = open_session(SessionOptions.from_args(args), "viewer")
-    except SessionError as e:
-        print(f"teleop monitor: {e}", file=sys.stderr)
-        rec.disconnect()
-        return 3
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, lambda *_: stop.set())
-    inbox = _Inbox()
+    return viewer
+
+
+def _subscribe(session: Any, keys: Keys, roles: tuple[str, ...], inbox: _Inbox, direct: bool) -> list[Any]:
+    """Telemetry of every role and the samples as sent (and, through a channel, as relayed)."""
     subs = [session.declare_subscriber(telemetry_key(keys.prefix, r), inbox.cb(f"tel:{r}")) for r in roles]
     subs += [session.declare_subscriber(keys.ms_tx, inbox.cb("tx:ms")),
              session.declare_subscriber(keys.sm_tx, inbox.cb("tx:sm"))]
-    if not args.direct:
+    if not direct:
         subs += [session.declare_subscriber(keys.ms_rx, inbox.cb("rx:ms")),
                  session.declare_subscriber(keys.sm_rx, inbox.cb("rx:sm"))]
-    mon = Monitor(rec, scen, roles, window)
-    print(f"teleop monitor: watching teleop/{args.name} (recording {rid})", file=sys.stderr, flush=True)
-    t_end = time.time() + (args.max_s if args.max_s is not None else scen.duration + 120.0)
-    status = session.declare_publisher(keys.status("monitor"))
-    ready = msgpack.packb({"role": "monitor", "state": "ready"})
-    cycle = 0
+    return subs
+
+
+def _report(mon: Monitor, inbox: _Inbox) -> None:
+    print(f"teleop monitor: logged {mon.counts['scalars']} values, {mon.counts['telemetry']} telemetry "
+          f"messages, {mon.counts['samples']} samples, {mon.counts['events']} events; "
+          f"telemetry missed {sum(mon.gaps.values())}, rejected {sum(mon.tel_rejected.values())}, "
+          f"queue dropped {inbox.dropped}; RMS error {1e3 * mon.match.rms:.2f} mm over {mon.match.n} steps; "
+          f"cpu {_cpu_s():.2f} s",
+          file=sys.stderr, flush=True)
+
+
+def _close_recording(args: argparse.Namespace, rec: Any, viewer: Any, stop: threading.Event) -> None:
+    """Flush every sink, keep a web viewer serving when asked (until a signal), then let go of the viewer."""
     try:
-        while not stop.wait(CYCLE_S):
-            if cycle % 5 == 0:  # `teleop run` starts the run once the monitor is subscribed
-                with contextlib.suppress(Exception):
-                    status.put(ready)
-            cycle += 1
-            if cycle % SEND_EVERY == 0:
-                mon.handle(inbox.take())
-            if set(roles) <= mon.done or time.time() > t_end:
-                break
-        mon.handle(inbox.take())
-    finally:
-        for s in subs:
-            with contextlib.suppress(Exception):
-                s.undeclare()
-        mon.finish()
-        with contextlib.suppress(Exception):
-            session.close()
-        print(f"teleop monitor: logged {mon.counts['scalars']} values, {mon.counts['telemetry']} telemetry "
-              f"messages, {mon.counts['samples']} samples, {mon.counts['events']} events; "
-              f"telemetry missed {sum(mon.gaps.values())}, rejected {sum(mon.tel_rejected.values())}, "
-              f"queue dropped {inbox.dropped}; RMS error {1e3 * mon.match.rms:.2f} mm over {mon.match.n} steps; "
-              f"cpu {_cpu_s():.2f} s",
-              file=sys.stderr, flush=True)
-        try:
-            rec.flush(timeout_sec=10.0)
-        except RuntimeError as e:  # a viewer that went away: the file has it
-            print(f"teleop monitor: not every sink got the data: {e}", file=sys.stderr)
-        if viewer is not None and args.serve_web and args.keep_serving and not stop.is_set():
-            print("teleop monitor: the web viewer keeps serving this run; Ctrl-C to stop", file=sys.stderr)
-            stop.wait()
-        rec.disconnect()
-        if viewer is not None and not args.viewer:
-            viewer.stop()
-    return 0
+        rec.flush(timeout_sec=10.0)
+    except RuntimeError as e:  # a viewer that went away: the file has it
+        print(f"teleop monitor: not every sink got the data: {e}", file=sys.stderr)
+    if viewer is not None and args.serve_web and args.keep_serving and not stop.is_set():
+        print("teleop monitor: the web viewer keeps serving this run; Ctrl-C to stop", file=sys.stderr)
+        stop.wait()
+    rec.disconnect()
+    if viewer is not None and not args.viewer:
+        viewer.stop()
 
 
 def _cpu_s() -> float:
