@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .models import DiscreteMech, PlantParams, environment_force
+from .samples import MasterState, SlaveState
 
 
 class MasterConcealer:
@@ -24,24 +25,24 @@ class MasterConcealer:
 
     def __init__(self, params: PlantParams, Ts: float):
         self.model = DiscreteMech.from_params(params.master, Ts)
-        self.last = np.zeros(4)  # x_m, v_m, F_h(prev), F_e felt(prev) of the last sample used
+        self.last = MasterState(0.0, 0.0, 0.0, 0.0)  # the last sample used
         self.trend = 0.0  # F_h(prev) - F_h(prev-1) of the last two samples used
         self.concealed = 0
 
-    def use(self, sample_vec: np.ndarray) -> np.ndarray:
-        v = np.asarray(sample_vec, float).copy()
-        self.trend = v[2] - self.last[2]
-        self.last = v
-        return self.last
+    def use(self, sample: MasterState | np.ndarray) -> MasterState:
+        s = MasterState.of(sample)
+        self.trend = s.F_h - self.last.F_h
+        self.last = s
+        return s
 
-    def conceal(self, felt_assumed: float) -> np.ndarray:
+    def conceal(self, felt_assumed: float) -> MasterState:
         """Sample of the next state from the last one: the master moved under u_m = F_h - F_e,felt
         with F_h continuing its trend and the felt force the slave knows it sent."""
-        F_h = self.last[2] + self.trend
-        x = self.model.step(self.last[:2], F_h - felt_assumed)
+        F_h = self.last.F_h + self.trend
+        x = self.model.step(self.last.X, F_h - felt_assumed)
         self.concealed += 1
         trend = self.trend
-        out = self.use(np.array([x[0], x[1], F_h, felt_assumed]))
+        out = self.use(MasterState(float(x[0]), float(x[1]), F_h, float(felt_assumed)))
         self.trend = trend
         return out
 
@@ -50,17 +51,20 @@ class SlaveConcealer:
     def __init__(self, params: PlantParams, Ts: float):
         self.params = params
         self.model = DiscreteMech.from_params(params.global_slave, Ts)
-        self.last = np.zeros(4)  # x_s, v_s, F_e, u_s(prev)
+        self.last = SlaveState(0.0, 0.0, 0.0, 0.0)  # the last sample used
         self.concealed = 0
 
-    def use(self, sample_vec: np.ndarray) -> np.ndarray:
-        self.last = np.asarray(sample_vec, float).copy()
+    def use(self, sample: SlaveState | np.ndarray) -> SlaveState:
+        self.last = SlaveState.of(sample)
         return self.last
 
-    def conceal(self) -> np.ndarray:
-        x = self.model.step(self.last[:2], self.last[3])
+    def conceal(self) -> SlaveState:
+        """The next state under the held command u_s, and its F_e by (3)."""
+        last = self.last
+        x = self.model.step(last.X, last.u_s)
         self.concealed += 1
-        return self.use(np.array([x[0], x[1], environment_force(self.params.env, x[0], x[1]), self.last[3]]))
+        return self.use(SlaveState(float(x[0]), float(x[1]), float(environment_force(self.params.env, x[0], x[1])),
+                                   last.u_s))
 
 
 class MasterPredictor:

@@ -21,6 +21,7 @@ import numpy as np
 
 from .dgpc import DGPC, NO_LIMITS, DGPCDesign
 from .models import environment_force
+from .samples import MasterState, SlaveState
 from .scenario import Scenario
 from .sim import DGPCController, Loop, closed_loop_matrix
 
@@ -97,18 +98,18 @@ class OperatorVariant(DGPCController):
         self.c_filter = c_filter
         self.ef = np.zeros(1)
 
-    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray | None, target=None):
+    def control(self, ms: MasterState, X_s: np.ndarray, F_e: float, ss_old: SlaveState | None, target=None):
         c = self.c
         D = c.D
         d = D.cfg.d
-        c._master_sample(ms[0], ms[1], ms[2], ms[3])
+        c._master_sample(ms.x_m, ms.v_m, ms.F_h, ms.F_e_felt)
         if self.fe_mode == "true":
             c._fe.push(F_e)
         else:
-            est = D.est_phi @ np.array([ss_old[0], ss_old[1]]) + D.est_psi @ c.us  # (9)-(10)
+            est = D.est_phi @ ss_old.X + D.est_psi @ c.us  # (9)-(10)
             c.fe[: 2 * d] = est[::-1]
-            c.fe[2 * d] = environment_force(D.model_params.env, ss_old[0], ss_old[1])
-        x_meas = X_s[0] if self.e_mode == "fresh" else ss_old[0]
+            c.fe[2 * d] = environment_force(D.model_params.env, ss_old.x_s, ss_old.v_s)
+        x_meas = X_s[0] if self.e_mode == "fresh" else ss_old.x_s
         self.ef[0] = self.c_filter * self.ef[0] + (1.0 - self.c_filter) * (x_meas - c.yhat[self.lag])
         return c._solve(self.ef[0])
 

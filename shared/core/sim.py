@@ -18,6 +18,7 @@ import numpy as np
 from .conceal import MasterPredictor
 from .dgpc import DGPC, NO_LIMITS, ActuatorLimits, DGPCDesign, StepOut
 from .models import DiscreteMech, PlantParams, environment_force
+from .samples import MasterState, SlaveState
 from .scenario import Scenario
 from .supervisor import STATE_CODE, OperatorSide, SlaveSide
 
@@ -62,14 +63,14 @@ class PDController:
         self.limits, self.Ts = limits, Ts
         self.u_prev = 0.0
 
-    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray | None,
+    def control(self, ms: MasterState, X_s: np.ndarray, F_e: float, ss_old: SlaveState | None,
                 target: object = None) -> StepOut:
-        u = self.Kp * (ms[0] - X_s[0]) + self.Kd * (ms[1] - X_s[1])
+        u = self.Kp * (ms.x_m - X_s[0]) + self.Kd * (ms.v_m - X_s[1])
         u, sat = self.limits.apply(u, self.u_prev, self.Ts)
         self.u_prev = u
-        return StepOut(u_s=u, w=np.nan, dw=np.nan, e=np.nan, x_m_pred=ms[0], saturated=sat)
+        return StepOut(u_s=u, w=np.nan, dw=np.nan, e=np.nan, x_m_pred=ms.x_m, saturated=sat)
 
-    def hold(self, n: int, ms: np.ndarray, X_s: np.ndarray, F_e: float, u_cmd: float) -> StepOut:
+    def hold(self, n: int, ms: MasterState, X_s: np.ndarray, F_e: float, u_cmd: float) -> StepOut:
         u, sat = self.limits.apply(u_cmd, self.u_prev, self.Ts)
         self.u_prev = u
         return StepOut(u_s=u, w=np.nan, dw=np.nan, e=np.nan, x_m_pred=np.nan, saturated=sat)
@@ -93,21 +94,21 @@ class OpenLoopController:
         self.limits, self.Ts = limits, Ts
         self.u_prev = 0.0
 
-    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray | None,
+    def control(self, ms: MasterState, X_s: np.ndarray, F_e: float, ss_old: SlaveState | None,
                 target: object = None) -> StepOut:
         d = self.d
         self.fe[1:] = self.fe[:-1]
         self.fe[0] = F_e
         felt = self.fe[2 * d : d : -1] if d else np.zeros(0)  # F_e(n-2d .. n-d-1) = felt at m0 .. n-1
-        Xp = self.pred.predict(ms[:2], ms[2], felt)
+        Xp = self.pred.predict(ms.X, ms.F_h, felt)
         m, gs = self.model.master, self.model.global_slave
-        a = (ms[2] - self.fe[d] - m.B * Xp[1] - m.K * Xp[0]) / m.M  # (8) at the predicted state
+        a = (ms.F_h - self.fe[d] - m.B * Xp[1] - m.K * Xp[0]) / m.M  # (8) at the predicted state
         u = gs.M * a + gs.B * Xp[1] + gs.K * Xp[0]                   # (7)
         u, sat = self.limits.apply(u, self.u_prev, self.Ts)
         self.u_prev = u
         return StepOut(u_s=u, w=a, dw=np.nan, e=np.nan, x_m_pred=Xp[0], saturated=sat)
 
-    def hold(self, n: int, ms: np.ndarray, X_s: np.ndarray, F_e: float, u_cmd: float) -> StepOut:
+    def hold(self, n: int, ms: MasterState, X_s: np.ndarray, F_e: float, u_cmd: float) -> StepOut:
         self.fe[1:] = self.fe[:-1]
         self.fe[0] = F_e
         u, sat = self.limits.apply(u_cmd, self.u_prev, self.Ts)
@@ -131,13 +132,13 @@ class DGPCController:
         self.placement = design.cfg.placement
         self.rows = design.rows
 
-    def control(self, ms: np.ndarray, X_s: np.ndarray, F_e: float, ss_old: np.ndarray | None,
+    def control(self, ms: MasterState, X_s: np.ndarray, F_e: float, ss_old: SlaveState | None,
                 target: tuple | None = None) -> StepOut:
         if self.placement == "slave":
-            return self.c.step(ms[0], ms[1], ms[2], ms[3], X_s[0], F_e, target)
+            return self.c.step(ms.x_m, ms.v_m, ms.F_h, ms.F_e_felt, X_s[0], F_e, target)
         if target is not None:
             raise NotImplementedError("the supervisor's hold/resume targets need placement = 'slave'")
-        return self.c.step_operator(ms[0], ms[1], ms[2], ms[3], ss_old[0], ss_old[1])
+        return self.c.step_operator(ms.x_m, ms.v_m, ms.F_h, ms.F_e_felt, ss_old.x_s, ss_old.v_s)
 
     def start_resume(self, R_soft: float, alpha_rate: float, u_budget: float) -> None:
         """The supervisor's rejoin: the DGPC resumes with the gain of R_soft and is governed back to
@@ -152,10 +153,10 @@ class DGPCController:
     def end_resume(self) -> None:
         self.c.end_resume()
 
-    def hold(self, n: int, ms: np.ndarray, X_s: np.ndarray, F_e: float, u_cmd: float) -> StepOut:
+    def hold(self, n: int, ms: MasterState, X_s: np.ndarray, F_e: float, u_cmd: float) -> StepOut:
         if self.placement != "slave":
             raise NotImplementedError("the supervisor's hold needs placement = 'slave'")
-        return self.c.hold_step(ms[0], ms[1], ms[2], ms[3], X_s[0], X_s[1], F_e, u_cmd)
+        return self.c.hold_step(ms.x_m, ms.v_m, ms.F_h, ms.F_e_felt, X_s[0], X_s[1], F_e, u_cmd)
 
     def pack(self) -> np.ndarray:
         return self.c.pack()

@@ -39,6 +39,7 @@ import numpy as np
 
 from .conceal import MasterConcealer, MasterPredictor, SlaveConcealer
 from .models import PlantParams
+from .samples import MasterState, SlaveState
 
 TRACKING, CONCEALING, HOLD, RESUMING = "TRACKING", "CONCEALING", "HOLD", "RESUMING"
 STATES = (TRACKING, CONCEALING, HOLD, RESUMING)
@@ -140,11 +141,8 @@ class Rejoin:
         r = self.on_reference()
         return abs(r[0]) < tol and abs(r[1]) < tol
 
-    def shift(self, ms: np.ndarray) -> np.ndarray:
-        out = np.asarray(ms, float).copy()
-        out[0] += self.delta[0]
-        out[1] += self.delta[1]
-        return out
+    def shift(self, ms: MasterState) -> MasterState:
+        return ms._replace(x_m=ms.x_m + float(self.delta[0]), v_m=ms.v_m + float(self.delta[1]))
 
     def advance(self) -> None:
         self.delta = self.A @ self.delta
@@ -243,7 +241,7 @@ class SlaveTick:
     state: str
     concealed: bool
     saturated: bool
-    ms: np.ndarray        # the master sample used (received or concealed)
+    ms: MasterState       # the master sample used (received or concealed)
 
 
 class SlaveSide:
@@ -286,15 +284,20 @@ class SlaveSide:
             return 0.0
         return self._fe[back]
 
-    def _master_now(self, n: int, ms: np.ndarray) -> np.ndarray:
+    def _master_now(self, n: int, ms: MasterState) -> np.ndarray:
         """Predicted master state at n from the sample of state n - d (F_h held, felt force known)."""
         k = n - self.d
         felt = np.array([self._fe_at(n, k + c - self.d_sm) for c in range(self.d)])
-        return self.pred.predict(ms[:2], ms[2], felt)
+        return self.pred.predict(ms.X, ms.F_h, felt)
 
-    def tick(self, n: int, sample: np.ndarray | None, X_s: np.ndarray, F_e: float,
-             ss_old: np.ndarray | None = None, peer_alive: bool | None = None, late: int = 0) -> SlaveTick:
+    def tick(self, n: int, sample: MasterState | np.ndarray | None, X_s: np.ndarray, F_e: float,
+             ss_old: SlaveState | np.ndarray | None = None, peer_alive: bool | None = None,
+             late: int = 0) -> SlaveTick:
+        """sample: the master sample due (a vector in MasterState's order will do), None when missing;
+        ss_old: the slave sample the operator placement's controller sees."""
         sup, cfg = self.sup, self.cfg
+        if ss_old is not None:
+            ss_old = SlaveState.of(ss_old)
         if late:
             sup.note_late(n, late)
         prev = sup.state
@@ -347,7 +350,7 @@ class SlaveSide:
             self._sat_run = 0
         return SlaveTick(out.u_s, out.w, out.dw, out.e, x_ref, state, sample is None, out.saturated, ms)
 
-    def _rejoin(self, n: int, ms: np.ndarray, x_s: float, v_s: float) -> Rejoin:
+    def _rejoin(self, n: int, ms: MasterState, x_s: float, v_s: float) -> Rejoin:
         """The offset that puts the controller's reference on the slave's state now."""
         if self.rows is not None:  # the DGPC tracks the master predicted h ahead
             X_ref, d = self._master_now(n, ms), self.d
@@ -356,7 +359,7 @@ class SlaveSide:
             # makes the DGPC's horizon see the reference recede; measured worse, docs/safety.md.)
             v_ref = float(X_ref[1])
         else:  # a baseline tracks the delayed sample itself
-            X_ref, d = ms[:2], 0
+            X_ref, d = ms.X, 0
             v_ref = float(X_ref[1])
         return Rejoin.plan(n, x_s - float(X_ref[0]), v_s - v_ref, self.conceal.model, d)
 
@@ -389,20 +392,20 @@ class OperatorSide:
         self._F = 0.0       # force of the last tick before gain (received or concealed)
         self._F_hold = 0.0  # the force that fades out in HOLD
 
-    def tick(self, n: int, sample: np.ndarray | None, peer_alive: bool | None = None,
+    def tick(self, n: int, sample: SlaveState | np.ndarray | None, peer_alive: bool | None = None,
              late: int = 0) -> OperatorTick:
         if late:
             self.sup.note_late(n, late)
         prev = self.sup.state
         state = self.sup.update(n, sample is not None, peer_alive)
         if sample is not None:
-            F = float(self.conceal.use(sample)[2])
+            F = self.conceal.use(sample).F_e
         elif state == HOLD:
             if prev != HOLD:
                 self._F_hold = self._F
             F = self._F_hold
         else:
-            F = float(self.conceal.conceal()[2])
+            F = self.conceal.conceal().F_e
         self._F = F
         if self.cfg.enabled:
             if state == HOLD:
