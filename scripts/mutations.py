@@ -44,14 +44,14 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "self.fe_idx = np.clip(2 * d - 1 - np.arange(d + Hp), 0, None)", [T_MIN]),
     "drop H_s dw(n-1) in the reference's I_2": (
         DGPC, "ys_free = D.Fs @ yhat[:3] + D.Hs * self.dwprev[0] + e", "ys_free = D.Fs @ yhat[:3] + e", [T_MIN]),
-    "coupling lag one sample late": (DGPC, "                if lag >= 1:\n                    self.Cm[r, i - 1] = hm[lag - 1]",
-                                     "                if lag >= 2:\n                    self.Cm[r, i - 1] = hm[lag - 2]", [T_MIN]),
+    "coupling lag one sample late": (DGPC, "self.Cm = np.where(jj >= 1, hm[np.clip(jj - 1, 0, None)], 0.0)",
+                                     "self.Cm = np.where(jj >= 2, hm[np.clip(jj - 2, 0, None)], 0.0)", [T_MIN]),
     "(9) state propagated one step short": (DGPC, "self.est_phi[i - 1] = ce @ powers[i]",
                                             "self.est_phi[i - 1] = ce @ powers[i - 1]",
                                             [*T_PL_FAST, T_MIN]),
     "R halved in K_opt (29)": (DGPC, "Rm = c.R * np.eye(Hu)", "Rm = 0.5 * c.R * np.eye(Hu)", [T_MIN]),
-    "coupling F_e velocity term dropped": (DGPC, "ce = np.array([Ke, Be])\n        for i in range(1, nc + 1):",
-                                           "ce = np.array([Ke, 0.0])\n        for i in range(1, nc + 1):", [T_MIN]),
+    "coupling F_e velocity term dropped": (DGPC, "ce = np.array([Ke, Be])\n        rows = np.empty((nc + 1, 2))",
+                                           "ce = np.array([Ke, 0.0])\n        rows = np.empty((nc + 1, 2))", [T_MIN]),
 }
 
 
