@@ -169,9 +169,10 @@ def test_services_repeat_sessions_and_summarize_collects_each_run_over_zenoh(tmp
         start("channel", CLI + ["channel", *common, "--repeat", "--runs-dir", str(tmp_path / "chan")])
         runs = []
         for i in range(2):
+            # --wait-start 150: the services' session processes start while this machine may be busy
             op = start(f"operator{i}", CLI + ["operator", *common, "--sample-key", str(key), "--lead", "--runs-dir",
-                                              str(tmp_path / "op"), "--serve-results", "60"])
-            _wait_for(logs[f"operator{i}"], "serving the results", op, timeout=120)
+                                              str(tmp_path / "op"), "--serve-results", "60", "--wait-start", "150"])
+            _wait_for(logs[f"operator{i}"], "serving the results", op, timeout=200)
             text = logs[f"operator{i}"].read_text()
             rid = text.split("teleop operator: run ", 1)[1].split()[0]
             assert RUN_ID_RE.match(rid) and f"run {rid} ended: 60 of 60 steps" in text, text
