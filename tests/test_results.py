@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
@@ -224,3 +225,39 @@ def test_run_names_the_rerun_url_rerun_connect_and_warns_on_the_old_spelling(spe
     assert ("old name of --rerun-connect" in r.stderr) == (spelling == "--connect")
     assert build_parser().parse_args(["run", spelling, "rerun+http://h:9876/proxy"]).rerun_url == \
         "rerun+http://h:9876/proxy"
+
+
+def test_a_repeat_service_killed_with_9_leaves_no_session_process(tmp_path: Path) -> None:
+    """The session child is tied to the service's life (PR_SET_PDEATHSIG): kill -9 of a --repeat
+    slave must not leave its child waiting for a start forever (seen before the fix: orphans with
+    --wait-start inf after a test killed its services)."""
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    log = tmp_path / "slave.log"
+    with open(log, "w") as f:
+        svc = subprocess.Popen(CLI + ["slave", "--scenario", "fast", "--name", f"k9{os.getpid()}", "--insecure",
+                                      "--mode", "client", "--connect", ep, "--repeat", "--runs-dir",
+                                      str(tmp_path / "runs")], stdout=f, stderr=subprocess.STDOUT)
+    child = None
+    try:
+        end = time.time() + 60
+        while child is None and time.time() < end:  # the session process: the one whose parent is svc
+            out = subprocess.run(["pgrep", "-P", str(svc.pid)], capture_output=True, text=True, check=False).stdout
+            child = int(out.split()[0]) if out.split() else None
+            time.sleep(0.2)
+        assert child is not None, log.read_text()
+        svc.kill()
+        svc.wait(10)
+        end = time.time() + 20
+        while time.time() < end and os.path.exists(f"/proc/{child}") and \
+                Path(f"/proc/{child}/stat").read_text().split()[2] != "Z":
+            time.sleep(0.1)
+        gone = not os.path.exists(f"/proc/{child}") or Path(f"/proc/{child}/stat").read_text().split()[2] == "Z"
+        assert gone, f"session process {child} still runs after its service was killed\n{log.read_text()}"
+    finally:
+        if svc.poll() is None:
+            svc.kill()
+            svc.wait()
+        if child is not None:  # on a failure: not left behind by the test either
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child, signal.SIGKILL)

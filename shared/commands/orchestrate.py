@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
 import secrets
@@ -44,6 +43,7 @@ from ..core.protocol import Keys
 from ..core.scenario import Scenario
 from ..runtime.frontdoor import OutDir, scenario_for, seconds, warn
 from ..runtime.node import publish_start, publish_stop
+from ..runtime.procs import die_with_parent
 from ..runtime.rt import add_rt_args, realtime_from_args
 from ..runtime.session import SessionError, SessionOptions, open_session
 
@@ -57,7 +57,6 @@ REPUBLISH_S = 0.5    # the start message is republished this often, for late joi
 STOP_GRACE_S = 4.0   # after the stop message, before SIGTERM
 KILL_GRACE_S = 3.0   # after SIGTERM, before SIGKILL of the process group
 MAX_RESTARTS = 5
-PR_SET_PDEATHSIG = 1
 
 
 def free_port() -> int:
@@ -292,24 +291,6 @@ class _Signals:
             signal.signal(s, h)
 
 
-def _die_with_parent() -> Any:
-    """preexec_fn: SIGTERM this child when the orchestrator dies (Linux PR_SET_PDEATHSIG); the
-    foreign function is looked up here, before the fork."""
-    if not sys.platform.startswith("linux"):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl
-    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
-    parent = os.getpid()
-    term = int(signal.SIGTERM)
-
-    def preexec() -> None:
-        prctl(PR_SET_PDEATHSIG, term, 0, 0, 0)
-        if os.getppid() != parent:  # the orchestrator died before prctl took effect
-            os.kill(os.getpid(), term)
-
-    return preexec
-
-
 def _exit_text(rc: int) -> str:
     if rc < 0:
         with contextlib.suppress(ValueError):
@@ -359,7 +340,7 @@ class _Run:
         self.channel_down = False
         self.held = False
         self.t_wall0 = time.time()
-        self.preexec = _die_with_parent()
+        self.preexec = die_with_parent()
         # sealed by default: a fresh key ring per run (or the provisioned one), handed over in the
         # environment; the nonce goes into the (sealed) start and is bound into every tag
         self.auth = (None if getattr(a, "insecure", False)

@@ -27,6 +27,7 @@ import sys
 import time
 from pathlib import Path
 
+from .procs import die_with_parent
 from .results import latest_run
 
 RETRY_S = 5.0
@@ -65,12 +66,13 @@ def run_repeated(role: str, args: argparse.Namespace) -> int:
     skip: list[str] = []
     crashes: list[float] = []
     sessions = 0
+    preexec = die_with_parent()  # a service killed with -9 leaves no session process behind
     print(f"teleop {role}: serving sessions of {args.name!r} one after another; results in {runs_dir}/<run-id>/",
           file=sys.stderr, flush=True)
     while not stop:
         before = latest_run(runs_dir)
         cmd = base + [a for rid in skip for a in ("--skip-run", rid)]
-        child = subprocess.Popen(cmd)
+        child = subprocess.Popen(cmd, preexec_fn=preexec)  # noqa: PLW1509 - prctl only, no locks taken
         rc = child.wait()
         after = latest_run(runs_dir)
         ran = after is not None and after != before
