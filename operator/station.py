@@ -10,6 +10,7 @@ import msgpack
 import numpy as np
 
 from ..shared.core.protocol import MasterSample, SlaveSample, encode
+from ..shared.core.samples import SlaveState
 from ..shared.core.sim import MasterStation
 from ..shared.core.supervisor import HOLD, STATE_CODE, OperatorSide, OperatorTick
 from ..shared.runtime.node import ClockTracker, Node, RoleRun, Start, add_common_args, run_role, take_due
@@ -71,7 +72,6 @@ class OperatorRun(RoleRun):
     """One run of the operator station: the master device (1) under F_h, the slave's samples played
     out at constant h, the supervisor's felt force, a master sample sent each tick."""
 
-    FIELDS = ("x_s", "v_s", "F_e", "u_s")  # of a slave sample, as the supervisor takes them
 
     def __init__(self, node: Node) -> None:
         args, keys = node.args, node.keys
@@ -115,7 +115,7 @@ class OperatorRun(RoleRun):
         if n % 10 == 0 and tracker.has_estimate():
             stale = n < self.own_offset_until or tracker.stepping
             rx.set_clock_offset(-tracker.offset() if stale else best_offset(tracker, self.peer_est))  # rx - tx
-        vec, delay, late = take_due(rx, n, self.d, self.FIELDS)
+        vec, delay, late = take_due(rx, n, self.d, SlaveState)
         out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late)
         F_ef, F_h = out.F_e_felt, float(self.F[n])
         tr["x_m"][n], tr["v_m"][n] = self.master.X

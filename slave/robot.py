@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from ..shared.core.protocol import MasterSample, SlaveSample, encode
+from ..shared.core.samples import MasterState
 from ..shared.core.sim import SlavePlant, UnstableTuning, check_stability, make_slave_side
 from ..shared.core.supervisor import HOLD, STATE_CODE, SlaveTick
 from ..shared.runtime.node import Node, RoleRun, Start, add_common_args, run_role, take_due
@@ -55,7 +56,6 @@ class SlaveRun(RoleRun):
     (shared/sim.make_slave_side, as in teleop sim), the slave robot and its environment (2)-(4), a
     slave sample sent each tick."""
 
-    FIELDS = ("x_m", "v_m", "F_h", "F_e_felt")  # of a master sample, as the supervisor takes them
     TRACES = ("x_s", "v_s", "F_e", "u_s", "w", "dw", "e", "x_m_pred", "ms_delay", "concealed", "x_m_rx", "state",
               "saturated", "period_error_ms")
 
@@ -106,7 +106,7 @@ class SlaveRun(RoleRun):
         self.ticker.wait(n)
         if node.tick_events(n, self.ticker, tracker) or n % 10 == 0:  # re-based after a clock step, or due
             rx.set_clock_offset(-tracker.offset())
-        vec, delay, late = take_due(rx, n, self.d, self.FIELDS)
+        vec, delay, late = take_due(rx, n, self.d, MasterState)
         F_e = plant.F_e
         tr["x_s"][n], tr["v_s"][n] = plant.X
         out = self.side.tick(n, vec, plant.X, F_e, peer_alive=node.peer_alive(self.peers), late=late)

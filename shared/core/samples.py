@@ -1,7 +1,8 @@
 """The peer's sample as the core reads it: named fields instead of positions in a vector (pure).
 
-The runtime's take_due and the simulator's registers hand samples over as vectors in this field
-order; SlaveSide / OperatorSide turn them into these once per tick (`of`). The wire format is
+The runtime's take_due builds them from the wire samples by field name; the simulator's registers
+hand samples over as vectors in this field order, which SlaveSide / OperatorSide turn into these
+once per tick (`of`, a no-op on a state already typed). The wire format is
 protocol.MasterSample / SlaveSample (with seq, k, t_send); these are only the physics."""
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
@@ -29,6 +29,7 @@ from ..core.clocksync import ClockEstimator
 from ..core.forces import ForceProfile
 from ..core.playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
 from ..core.protocol import Decoder, Keys
+from ..core.samples import MasterState, SlaveState
 from ..core.scenario import Scenario, load
 from .frontdoor import seconds
 from .liveness import Liveness
@@ -39,6 +40,7 @@ from .session import ClockClient, SessionError, SessionOptions, open_session, se
 from .telemetry import TelemetryPublisher, telemetry_key
 
 ROLES = ("operator", "channel", "slave")
+S = TypeVar("S", MasterState, SlaveState)
 
 
 def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
@@ -641,25 +643,22 @@ class RoleRun:
         return (cpu1.ru_utime + cpu1.ru_stime) - (self._cpu0.ru_utime + self._cpu0.ru_stime)
 
 
-def take_due(worker: PlayoutWorker, n: int, d: int, fields: tuple[str, ...]) -> tuple[np.ndarray | None, float, int]:
+def take_due(worker: PlayoutWorker, n: int, d: int, state: type[S]) -> tuple[S | None, float, int]:
     """The peer's sample due at tick n (step k = n - d: played out at the constant delay h = d Ts) as
-    the vector of its `fields`, its reconstructed one-way delay (NaN when none), and how many samples
-    came late since the last tick. Before k = 1: the zero initial conditions both ends know. None:
-    not there at its tick (the supervisor conceals, then holds). The operator's and the slave's loops
-    both take their samples here."""
+    the core's typed `state` (core/samples.py: MasterState or SlaveState, read by field name from the
+    wire sample), its reconstructed one-way delay (NaN when none), and how many samples came late
+    since the last tick. Before k = 1: the zero initial conditions both ends know. None: not there
+    at its tick (the supervisor conceals, then holds). The operator's and the slave's loops both take
+    their samples here."""
     j = n - d
     delay = float("nan")
-    vec: np.ndarray | None
     if j <= 0:
-        vec = np.zeros(len(fields))
-    else:
-        got = worker.take(j)
-        vec = None
-        if got is not None:
-            s = got.sample
-            vec = np.array([getattr(s, f) for f in fields])
-            delay = got.delay
-    return vec, delay, len(worker.drain_late())
+        return state(*(0.0 for _ in state._fields)), delay, len(worker.drain_late())
+    got = worker.take(j)
+    if got is None:
+        return None, delay, len(worker.drain_late())
+    s = got.sample
+    return state(*(float(getattr(s, f)) for f in state._fields)), got.delay, len(worker.drain_late())
 
 
 def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:

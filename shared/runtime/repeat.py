@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from .procs import die_with_parent
@@ -105,7 +106,9 @@ def run_repeated(role: str, args: argparse.Namespace) -> int:
     return 0
 
 
-def _sleep(s: float, stopped: object) -> None:
+def _sleep(s: float, stopped: Callable[[], bool]) -> None:
+    """Polls instead of waiting on an Event: the signal handler runs on this thread and an Event's
+    lock taken there could deadlock (shared/runtime/node.py, install_signals)."""
     end = time.monotonic() + s
-    while time.monotonic() < end and not stopped():  # type: ignore[operator]
+    while time.monotonic() < end and not stopped():
         time.sleep(0.1)
