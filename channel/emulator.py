@@ -25,6 +25,7 @@ from ..shared.runtime.node import (
     run_role,
     sample_publisher,
 )
+from ..shared.runtime.rt import prepare_loop
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -92,11 +93,15 @@ class Direction(SubscribedWorker):
                 self.dropped_k.append(msg.k)
             elif len(times) > 1:
                 self.duplicated_k.append(msg.k)
+            top = self.heap[0][0] if self.heap else math.inf
             for t in times:
                 self._n += 1
                 heapq.heappush(self.heap, (t, self._n, payload, msg.k, msg.t_send + self.imp.offset))
             self.pending_max = max(self.pending_max, len(self.heap))
-            self.cv.notify()
+            if times and min(times) < top:
+                # the forwarding thread sleeps until the earliest release: wake it only when that
+                # moved earlier (with a constant delay, never: 1000 needless wake-ups a second at 1 kHz)
+                self.cv.notify()
 
     def _run(self) -> None:
         while True:
@@ -128,19 +133,26 @@ class Direction(SubscribedWorker):
             with self.cv:
                 self.imp.set_clock_offset(off)
 
-    def stats(self) -> dict:
+    def stats(self, per_k: bool = True, defer: bool = False) -> dict:
+        """Counts and statistics; with per_k the per-step records too (dropped, duplicated and
+        applied delay by k: up to RECENT entries each, 15-25 ms to build at 1 kHz). Checkpoints
+        leave them out (the final result has them), and they are built outside the lock the
+        callback needs: a 25 ms hold there made a burst of late samples every second at 1 kHz."""
         with self.cv:
-            s = self.imp.stats()
+            s = self.imp.stats(defer)
             reasons = self.decoder.reasons() | {k: v for k, v in self.refused.items() if v}
             s["rejected"] = sum(reasons.values())
             s["rejected_reasons"] = reasons
             s["pending"] = len(self.heap)
             s["pending_max"] = self.pending_max
             s["pending_cap"] = self.cap
-            s["dropped_k"] = list(self.dropped_k)
-            s["duplicated_k"] = list(self.duplicated_k)
-            s["applied_delay_by_k"] = {str(k): v for k, v in sorted(self.applied_by_k.items())}
-            s["forward_error_ms"] = self.forward_error.summary()
+            if per_k:
+                dropped, duplicated = list(self.dropped_k), list(self.duplicated_k)
+                applied = list(self.applied_by_k.items())
+            s["forward_error_ms"] = self.forward_error.summary(defer)
+        if per_k:
+            s["dropped_k"], s["duplicated_k"] = dropped, duplicated
+            s["applied_delay_by_k"] = {str(k): v for k, v in sorted(applied)}
         s["clock"] = self.tracker.snapshot()
         return s
 
@@ -164,6 +176,7 @@ def _run(node: Node) -> int:
         return 4
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     epoch_local = _join(start, dirs)
+    prepare_loop(scen.Ts)
     steps = min(scen.steps, start.steps)
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
     # the end and the outage windows follow from the epoch, so a channel started after it (restarted,
@@ -178,11 +191,11 @@ def _run(node: Node) -> int:
         node.event("joined_late", f"instance {args.instance} joined {late_s:.2f} s after the start",
                    n=max(0, int(late_s / scen.Ts)))
 
-    def result() -> dict:
+    def result(per_k: bool = True, defer: bool = False) -> dict:
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         return {"role": "channel", "instance": args.instance, "joined_late_s": max(0.0, late_s),
                 "config": {k: c.to_dict() for k, c in cfg.items()}, "seed": args.seed,
-                "directions": {k: d.stats() for k, d in dirs.items()}, "realtime": node.realtime,
+                "directions": {k: d.stats(per_k, defer) for k, d in dirs.items()}, "realtime": node.realtime,
                 "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)}
 
     while not node.stop.wait(0.25) and time.time() < end:
@@ -192,7 +205,7 @@ def _run(node: Node) -> int:
         if 0 <= n < steps:  # after the last step only the in-flight samples are forwarded
             node.log(n, _telemetry(dirs))
         node.publish_status(state="running", **{f"{k}_forwarded": d.imp.forwarded for k, d in dirs.items()})
-        node.checkpoint(max(n, 0), result)
+        node.checkpoint(max(n, 0), lambda defer: result(per_k=False, defer=defer))
     node.write_result(result())
     node.publish_status(state="done")
     node.journal_end(_counts_said(dirs))

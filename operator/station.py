@@ -139,17 +139,17 @@ class OperatorRun(RoleRun):
                      "state": tr["state"][n], "felt_gain": out.gain,
                      "period_error_ms": self.ticker.stats.last_error * 1e3, "missed": self.ticker.stats.missed})
         self.logged_events = node.report_events(self.side.sup.events, self.logged_events)
-        if n % 10 == 0 or out.state == HOLD:
+        if self.status_due(n, out.state == HOLD):
             node.publish_status(state="running", n=n, x_m=float(tr["x_m"][n]), late=st.late, lost=st.lost,
                                 delay=None if np.isnan(delay) else float(delay), supervisor=out.state,
                                 felt_gain=out.gain)
 
-    def result(self) -> dict:  # the final write's and every checkpoint's
+    def result(self, defer: bool = False) -> dict:  # the final write's and every checkpoint's (defer)
         node, tracker, peer_est = self.node, self.tracker, self.peer_est
         sup = self.side.summary()
         return {"role": "operator", "steps": self.n_done, "h_s": self.d * self.Ts, "d": self.d,
-                "epoch": self.start.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(),
-                "feedback": self.rx.stats(), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
+                "epoch": self.start.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(defer),
+                "feedback": self.rx.stats(defer), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
                 "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
                                "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],

@@ -133,7 +133,7 @@ class SlaveRun(RoleRun):
                 "state": tr["state"][n], "period_error_ms": tr["period_error_ms"][n],
                 "missed": self.ticker.stats.missed}
         self.logged_events = node.report_events(self.side.sup.events, self.logged_events)
-        if n % 10 == 0 or out.state == HOLD:
+        if self.status_due(n, out.state == HOLD):
             snap = self.tracker.snapshot()
             vals.update({"clock_offset": snap["offset"], "clock_bound": snap["bound"],
                          "clock_skew_ppm": snap["skew_ppm"]})
@@ -143,12 +143,12 @@ class SlaveRun(RoleRun):
                                 clock_offset=snap["offset"], clock_bound=snap["bound"])
         node.log(n, vals)
 
-    def result(self) -> dict:  # the final write's and every checkpoint's
+    def result(self, defer: bool = False) -> dict:  # the final write's and every checkpoint's (defer)
         node, scen, side = self.node, self.node.scen, self.side
         sup = side.summary()
         return {"role": "slave", "steps": self.n_done, "h_s": self.d * self.Ts, "d": self.d, "d_sm": self.d_sm,
-                "epoch_local": self.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(),
-                "master_in": self.rx.stats(), "concealed": side.sup.concealed, "clock": self.tracker.snapshot(),
+                "epoch_local": self.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(defer),
+                "master_in": self.rx.stats(defer), "concealed": side.sup.concealed, "clock": self.tracker.snapshot(),
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
                 "limits": {"u_max_N": scen.limits.u_max_N, "du_max_N_per_s": scen.limits.du_max_N_per_s},
                 "realtime": getattr(node, "realtime", None), "peers": node.liveness.snapshot(),

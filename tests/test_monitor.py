@@ -240,3 +240,38 @@ def test_a_dead_monitor_costs_the_run_nothing(tmp_path: Path) -> None:
     rr = read_scalars(out / "recording.rrd")
     np.testing.assert_array_equal(rr["/positions/x_s"], np.load(out / "parts" / "slave.npz")["x_s"])
     assert len(rr["/tracking/error"]) == 120
+
+
+def test_at_1_khz_the_monitor_pairs_tracking_from_telemetry_without_the_sample_streams(tmp_path: Path) -> None:
+    """From 200 Hz up the monitor does not subscribe to the samples (the router would send every
+    sample twice); the tracking error comes from the telemetry rows, the same values by step k."""
+    import rerun as rr
+    from teleop.shared.core.scenario import load as load_scenario
+    from teleop.shared.views import monitor as mon_mod
+    from teleop.shared.views.rerun_log import APP_ID, read_scalars
+
+    assert mon_mod.reads_samples(0.05) and mon_mod.reads_samples(0.005) and not mon_mod.reads_samples(0.001)
+    scen = load_scenario("lan-1khz")
+    path = tmp_path / "m.rrd"
+    rec = rr.RecordingStream(APP_ID, recording_id="t1khz")
+    rec.set_sinks(rr.FileSink(str(path)))
+    m = mon_mod.Monitor(rec, scen, ("operator", "slave"), None)
+    assert not m.samples
+    rng = np.random.default_rng(3)
+    x_m, x_s = rng.normal(size=120), rng.normal(size=120)
+    bufs = {r: TelemetryBuffer(r, scen.Ts, every=50) for r in ("operator", "slave")}
+    items = []
+    for k in range(120):  # the slave's rows first for some steps: pairing waits for either side
+        for role, row in (("slave", {"x_s": x_s[k]}), ("operator", {"x_m": x_m[k]})):
+            msg = bufs[role].add(k, row)
+            if msg is not None:
+                items.append((f"tel:{role}", msg, 0.0))
+    items += [(f"tel:{r}", msg, 0.0) for r, b in bufs.items() if (msg := b.take()) is not None]
+    m.handle(items)
+    rec.flush()
+    rec.disconnect()
+    got = read_scalars(path)
+    k = got.steps["/tracking/error"]
+    assert sorted(k.tolist()) == list(range(120))
+    np.testing.assert_array_equal(got["/tracking/error"], (x_s - x_m)[k])
+    assert m.counts["samples"] == 0

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .metrics import summary_stats
+from .playout import VALUES_KEY
 
 JITTER_KINDS = ("none", "uniform", "normal", "pareto")
 LOSS_KINDS = ("none", "bernoulli", "gilbert_elliott")
@@ -465,8 +466,9 @@ class Impairment:
         self.forwarded += len(times)
         return times
 
-    def stats(self) -> dict[str, Any]:
-        """Counters; received == forwarded - duplicated + dropped_loss + dropped_outage."""
+    def stats(self, defer: bool = False) -> dict[str, Any]:
+        """Counters; received == forwarded - duplicated + dropped_loss + dropped_outage. defer: the
+        delay statistics are left to playout.resolve_quantiles (a copy of the history is parked)."""
         return {
             "received": self.received,
             "forwarded": self.forwarded,
@@ -475,7 +477,7 @@ class Impairment:
             "duplicated": self.duplicated,
             "reordered": self.reordered,
             "clamped": self.clamped,
-            "delay": summary_stats(self._delays),
+            "delay": {VALUES_KEY: list(self._delays)} if defer else summary_stats(self._delays),
         }
 
 

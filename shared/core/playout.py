@@ -28,6 +28,8 @@ from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
+from .metrics import summary_stats
+
 ACCEPTED = "accepted"  # stored under its k until the take of k
 DUPLICATE = "duplicate"  # same k already seen (waiting, taken, or arrived late): the first copy wins
 STALE = "stale"  # k already consumed or skipped by the consumer (a late arrival is stale): dropped
@@ -87,15 +89,47 @@ class Stats:
             return self._ring[: self.n].copy()
         return np.concatenate([self._ring[self._i:], self._ring[: self._i]])
 
-    def summary(self) -> dict[str, Any]:
-        """Like metrics.summary_stats, plus `window`: median and p99 cover the most recent `window` values."""
+    def summary(self, defer: bool = False) -> dict[str, Any]:
+        """Like metrics.summary_stats, plus `window`: median and p99 cover the most recent `window` values.
+        defer: leave median and p99 to `resolve_quantiles` (the summary carries a copy of the recent
+        values): a control loop's checkpoint takes the copy, another thread does the O(window) work."""
         if self.n == 0:
             return {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None,
                     "window": self.window}
-        r = self.recent()
-        return {"n": self.n, "mean": self._sum / self.n, "min": float(self.min),
-                "median": float(np.median(r)), "p99": float(np.percentile(r, 99)), "max": float(self.max),
-                "window": self.window}
+        out = {"n": self.n, "mean": self._sum / self.n, "min": float(self.min), "median": None, "p99": None,
+               "max": float(self.max), "window": self.window}
+        return defer_quantiles(out, self.recent(), defer)
+
+
+RECENT_KEY = "_recent"  # a deferred summary's copy of its recent values (never written out)
+VALUES_KEY = "_values"  # a deferred metrics.summary_stats: the values it is to summarise
+
+
+def defer_quantiles(out: dict[str, Any], recent: np.ndarray, defer: bool) -> dict[str, Any]:
+    """Fill out's median and p99 from `recent` now, or (defer) park `recent` for resolve_quantiles."""
+    out[RECENT_KEY] = recent
+    return out if defer else resolve_quantiles(out)
+
+
+def resolve_quantiles(doc: Any) -> Any:
+    """Fill in place every deferred summary in doc (nested dicts and lists): median and p99 of the
+    parked recent values, or a whole metrics.summary_stats of parked values ({VALUES_KEY: values});
+    the parked values are removed. Returns doc."""
+    if isinstance(doc, dict):
+        r = doc.pop(RECENT_KEY, None)
+        if r is not None:
+            doc["median"], doc["p99"] = float(np.median(r)), float(np.percentile(r, 99))
+        values = doc.pop(VALUES_KEY, None)
+        if values is not None:
+            doc.update(summary_stats(values))
+        for v in doc.values():
+            if isinstance(v, (dict, list)):
+                resolve_quantiles(v)
+    elif isinstance(doc, list):
+        for v in doc:
+            if isinstance(v, (dict, list)):
+                resolve_quantiles(v)
+    return doc
 
 
 class Stamped(Protocol):
@@ -331,7 +365,8 @@ class Mailbox(Generic[S]):
     def last_taken(self) -> int | None:
         return self._last_taken
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self, defer: bool = False) -> dict[str, Any]:
+        """Counts and the delay and slack statistics (defer: see Stats.summary)."""
         return {
             "pushed": self.pushed,
             "accepted": self.accepted,
@@ -353,6 +388,6 @@ class Mailbox(Generic[S]):
             "max_future_s": self.max_future_s,
             "max_age_s": self.max_age_s,
             "offset": self.offset,
-            "delay": self.delays.summary(),
-            "slack": self.slacks.summary(),
+            "delay": self.delays.summary(defer),
+            "slack": self.slacks.summary(defer),
         }

@@ -191,6 +191,17 @@ def _is_int(v: Any) -> bool:
 
 def _check_value(f: _Field, v: Any) -> int | float:
     """Return the validated value or raise DecodeError. Shared by encode and decode."""
+    # fast path, the values of every genuine sample: a float in range (NaN fails every comparison,
+    # inf the bound) or an int index; anything else takes the full checks below, which say why
+    t, kind = type(v), f.kind
+    if t is float:
+        if kind == _TIME:
+            if 0.0 <= v <= MAX_TIME:
+                return v
+        elif kind != _INDEX and -_BOUNDS[kind] <= v <= _BOUNDS[kind]:
+            return v
+    elif t is int and kind == _INDEX and 0 <= v < MAX_INDEX:
+        return v
     if f.kind == _INDEX:
         if not _is_int(v):
             raise DecodeError(WRONG_TYPE, f"{f.key} must be an integer, got {type(v).__name__}")

@@ -183,8 +183,10 @@ class LinkSupervisor:
         """The delay exceeds h persistently: at least resume_samples late arrivals within late_memory_s
         (one stall that makes a single sample late does not label a burst-loss hold)."""
         horizon = self.cfg.late_memory_s / self.Ts
-        recent = sum(1 for m in self._late_at if n - m <= horizon)
-        return recent >= max(2, self.cfg.resume_samples)
+        need = max(2, self.cfg.resume_samples)
+        # _late_at is in tick order: `need` of them are recent iff the need-th newest one is (O(1)
+        # per tick instead of a scan of up to 64, which every tick of a 1 kHz loop paid)
+        return len(self._late_at) >= need and n - self._late_at[-need] <= horizon
 
     def update(self, n: int, present: bool, peer_alive: bool | None = None) -> str:
         """Advance the state for tick n, given whether this tick's sample is there."""

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import json
 import os
 import resource
@@ -16,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,14 +27,24 @@ import numpy as np
 from ..core.auth import NONCE_LEN, AuthError, SampleAuth, Seal, is_sealed, peek
 from ..core.clocksync import ClockEstimator
 from ..core.forces import ForceProfile
-from ..core.playout import AHEAD_MIN, AHEAD_S, MAX_AGE_S, MAX_FUTURE_S, WINDOW, Late, Mailbox, Taken
+from ..core.playout import (
+    AHEAD_MIN,
+    AHEAD_S,
+    MAX_AGE_S,
+    MAX_FUTURE_S,
+    WINDOW,
+    Late,
+    Mailbox,
+    Taken,
+    resolve_quantiles,
+)
 from ..core.protocol import Decoder, Keys
 from ..core.samples import MasterState, SlaveState
 from ..core.scenario import Scenario, load
 from .frontdoor import seconds
 from .liveness import Liveness
 from .results import ResultsServer, open_run_folder, run_id
-from .rt import WallWatch, add_rt_args, realtime_from_args, wall_minus_monotonic
+from .rt import WallWatch, add_rt_args, prepare_loop, realtime_from_args, wall_minus_monotonic
 from .rt import sleep as rt_sleep
 from .session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 from .telemetry import TelemetryPublisher, telemetry_key
@@ -95,6 +105,15 @@ def sample_publisher(session: Any, key: str) -> Any:
 
     return session.declare_publisher(key, express=True, priority=zenoh.Priority.REAL_TIME,
                                      congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def direct(cb: Callable[[Any], None]) -> Any:
+    """A subscriber callback run on Zenoh's own receiving thread (`indirect=False`) instead of
+    being handed to a Python thread of zenoh-python's: one thread wake-up and GIL hand-over less per
+    sample. Only for callbacks that never block (decode, push under a short lock)."""
+    import zenoh
+
+    return zenoh.handlers.Callback(cb, indirect=False)
 
 
 def ctl_key(keys: Keys) -> str:
@@ -443,22 +462,24 @@ class Node:
             self.telem.events(events[done:])
         return len(events)
 
-    def checkpoint(self, n: int, result: Callable[[], dict],
+    def checkpoint(self, n: int, result: Callable[..., dict],
                    traces: Callable[[], dict[str, np.ndarray]] | None = None) -> bool:
         """Call once per loop iteration with n = steps done. At most once per CHECKPOINT_S of wall
         time: ROLE.json (result() with "partial": true, "steps": n) and ROLE.npz (traces()) are written
         atomically (temp file + os.replace): a kill -9 loses at most the last second. The loop thread
         only builds result() and takes the traces (views of steps < n, which no longer change); the
         JSON, the npz and the writes run on a writer thread (2-25 ms per checkpoint at 1 kHz, measured:
-        tens of missed deadlines each when the loop did them). The loop-thread cost of each checkpoint
-        is measured ("checkpoints" in the result). True when it handed one over."""
+        tens of missed deadlines each when the loop did them). result(defer=True) leaves the medians and
+        p99s to the writer thread too (playout.resolve_quantiles: 1-2 ms over 100 000-value windows, a
+        missed 1 ms deadline every second when the loop did them). The loop-thread cost of each
+        checkpoint is measured ("checkpoints" in the result). True when it handed one over."""
         self._n = n
         now = time.monotonic()
         if self.out is None or now - self._ckpt_t < self.CHECKPOINT_S:
             return False
         self._ckpt_t = now
         t0 = time.perf_counter()
-        doc = dict(result())
+        doc = dict(result(defer=True))
         doc["steps"] = n
         doc["partial"] = True
         self._ckpt.submit(doc, traces() if traces is not None else None)
@@ -467,6 +488,7 @@ class Node:
 
     def _write(self, doc: dict, traces: dict[str, np.ndarray] | None) -> None:
         assert self.out is not None
+        resolve_quantiles(doc)
         self.out.mkdir(parents=True, exist_ok=True)
         events = list(doc.get("events") or [])
         events += [e for e in list(self.events) if e not in events]
@@ -478,9 +500,7 @@ class Node:
         _atomic_write(self.out / f"{self.stem}.json",
                       (json.dumps(doc, indent=2, default=_jsonable) + "\n").encode())
         if traces is not None:
-            buf = io.BytesIO()
-            np.savez(buf, **traces)
-            _atomic_write(self.out / f"{self.stem}.npz", buf.getvalue())
+            _write_npz(self.out / f"{self.stem}.npz", traces)
 
     def announce_start(self, start: Start, every_s: float = 0.5) -> None:
         """Leader: republish the start (same epoch, same steps) every every_s until close(), so a
@@ -618,6 +638,7 @@ class RoleRun:
             print(f"teleop {self.node.role}: no start message (is the leader running?)", file=sys.stderr)
             return 4
         self.begin(start)
+        prepare_loop(self.Ts)
         self._cpu0 = resource.getrusage(resource.RUSAGE_SELF)  # the run's own CPU, not the design's
         for n in range(self.N):
             if self.node.stop.is_set():
@@ -633,6 +654,12 @@ class RoleRun:
 
     def finish(self) -> int:
         raise NotImplementedError
+
+    def status_due(self, n: int, holding: bool) -> bool:
+        """Whether tick n publishes the status (and the clock telemetry): every 10 ticks, and while
+        holding every tick up to one per 50 ms (every tick at 20 Hz, as before; at 1 kHz a status
+        per tick was 1000 messages a second for the router and the peer during a hold)."""
+        return n % 10 == 0 or (holding and n % max(1, round(0.05 / self.Ts)) == 0)
 
     def traces(self) -> dict[str, np.ndarray]:
         """The traces of the steps done (views: rows < n_done no longer change)."""
@@ -725,6 +752,39 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+class _Yielding:
+    """A file wrapper that writes in 64 KiB pieces and lets other threads have the GIL between them.
+    np.savez hands the zip stream each array in one write (and into a BytesIO, one more copy), C
+    calls that hold the GIL for their whole length: 4-6 ms for a minute of 1 kHz traces, measured
+    as the loop thread's wake-up delay; in pieces, under 0.6 ms."""
+
+    PIECE = 1 << 16
+
+    def __init__(self, f: Any) -> None:
+        self.f = f
+
+    def write(self, data: Any) -> int:
+        mv = memoryview(data).cast("B")
+        for i in range(0, len(mv), self.PIECE):
+            self.f.write(mv[i:i + self.PIECE])
+            time.sleep(0)  # a switch point: the GIL goes to a waiting thread (the control loop)
+        return len(mv)
+
+    def flush(self) -> None:
+        pass
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """np.savez's format (an uncompressed zip of .npy files, read by np.load), written atomically and
+    in pieces that never hold the GIL for long (see _Yielding)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, a in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as w:
+                np.lib.format.write_array(_Yielding(w), np.asanyarray(a), allow_pickle=False)
+    os.replace(tmp, path)
+
+
 def _jsonable(o: Any) -> Any:
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
@@ -742,7 +802,7 @@ class SubscribedWorker:
     def _start(self, session: Any, key: str, name: str) -> None:
         self.cv = threading.Condition()
         self._stop = False
-        self.sub = session.declare_subscriber(key, self._on_sample)
+        self.sub = session.declare_subscriber(key, direct(self._on_sample))
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.thread.start()
 
@@ -784,7 +844,7 @@ class PlayoutWorker:
         self.clock = clock
         self.wrong_type = 0
         self.lock = threading.Lock()
-        self.sub = session.declare_subscriber(key, self._on_sample)
+        self.sub = session.declare_subscriber(key, direct(self._on_sample))
 
     def _on_sample(self, sample: Any) -> None:
         payload = sample.payload.to_bytes()
@@ -818,9 +878,9 @@ class PlayoutWorker:
         with self.lock:
             return self.buf.drain_late()
 
-    def stats(self) -> dict:
+    def stats(self, defer: bool = False) -> dict:
         with self.lock:
-            s = self.buf.stats()
+            s = self.buf.stats(defer)
             s["rejected_decode"] = self.decoder.rejected_total
             s["rejected_reasons"] = dict(self.decoder.rejected)
             s["wrong_type"] = self.wrong_type

@@ -12,15 +12,19 @@ import argparse
 import ctypes
 import ctypes.util
 import errno
+import gc
 import math
 import os
 import resource
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, overload
 
 import numpy as np
+
+from ..core.playout import defer_quantiles
 
 RECENT_WINDOW = 100_000  # period errors kept for the median and p99 (100 s at 1 kHz, 83 min at 20 Hz)
 
@@ -94,20 +98,38 @@ class PeriodStats:
         if end > due + self.Ts:
             self.missed += 1
 
-    def summary(self) -> dict:
+    def summary(self, defer: bool = False) -> dict:
+        """defer: median and p99 left to playout.resolve_quantiles (as Stats.summary)."""
         n = self.ticks
         if n == 0:
             s: dict[str, Any] = {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None}
         else:
             recent = self._ring[: min(n, self._ring.size)] * 1e3
-            s = {"n": n, "mean": self._sum / n * 1e3, "min": self._min * 1e3,
-                 "median": float(np.median(recent)), "p99": float(np.percentile(recent, 99)),
-                 "max": self._max * 1e3}
+            s = defer_quantiles({"n": n, "mean": self._sum / n * 1e3, "min": self._min * 1e3, "median": None,
+                                 "p99": None, "max": self._max * 1e3}, recent, defer)
         s["window"] = self.window  # median and p99 cover the most recent `window` ticks
         return {"ticks": n, "missed_deadlines": self.missed, "period_error_ms": s, "clock": "monotonic"}
 
 
 _NEVER = threading.Event()
+
+
+def prepare_loop(Ts: float) -> float:
+    """Just before a control loop of period Ts; returns the GIL switch interval set (s).
+
+    * Collect once, then freeze every object alive (the imported modules, the DGPC design, the
+      sessions) out of the cyclic collector's reach. Without it a full (generation 2) collection
+      walks ~70 000 start-up objects: 10-30 ms with the GIL held, tens of missed 1 ms deadlines and a
+      burst of late samples whenever it comes. After it, a collection walks what the run allocated.
+    * The GIL switch interval becomes Ts / 10 (between 0.1 ms and CPython's default 5 ms). A thread
+      that wakes up waits for the GIL until its holder blocks or this interval forces a hand-over: at
+      the default, a waking loop thread waited up to 5 ms behind the checkpoint writer's JSON and npz
+      (a burst of late samples every second at 1 kHz). At 20 Hz it stays 5 ms."""
+    gc.collect()
+    gc.freeze()
+    interval = min(max(Ts / 10, 1e-4), 5e-3)
+    sys.setswitchinterval(interval)
+    return interval
 
 
 def sleep(seconds: float) -> None:

@@ -158,10 +158,9 @@ class TelemetryBuffer:
             col = cols.get(name)
             if col is None:
                 col = cols[name] = [None] * i
+            elif len(col) < i:  # a column some rows lack (the clock every 10th): padded when next used
+                col.extend([None] * (i - len(col)))
             col.append(v)
-        for col in cols.values():
-            if len(col) <= i:
-                col.append(None)
         return self.take() if i + 1 >= self.every else None
 
     def event(self, ev: Mapping[str, Any]) -> None:
@@ -172,6 +171,10 @@ class TelemetryBuffer:
         if not self._k and not self._events and not done:
             return None
         self.seq += 1
+        n = len(self._k)
+        for col in self._cols.values():  # the columns the last rows lacked
+            if len(col) < n:
+                col.extend([None] * (n - len(col)))
         msg: dict[str, Any] = {"v": TELEMETRY_VERSION, "type": "telemetry", "role": self.role, "seq": self.seq,
                                "Ts": self.Ts, "k": self._k, "f": self._cols, "ev": self._events}
         if done:

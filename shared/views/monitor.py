@@ -100,6 +100,21 @@ class _Inbox:
         return items
 
 
+def reads_samples(Ts: float) -> bool:
+    """Whether the monitor subscribes to the sample streams themselves at period Ts.
+
+    Every such subscription makes the router send a second copy of every sample, and the monitor
+    decode it: at 1 kHz that was about 4000 messages/s more for the router (which shares the CPU
+    with the control loops) and 0.2-0.3 of a core for the monitor. From SAMPLES_MIN_TS down, the
+    tracking error is paired from the telemetry rows instead (the same floats: a row of step k holds
+    x_m(k) and x_s(k), the states the samples of step k carry), and /network/*/channel_transit, the
+    monitor's own view of the transit, is not drawn (the receivers' measured delays still are)."""
+    return Ts >= SAMPLES_MIN_TS
+
+
+SAMPLES_MIN_TS = 0.005  # s: 200 Hz and slower
+
+
 class Monitor:
     """The logging side: everything in here runs on the drain thread."""
 
@@ -108,6 +123,7 @@ class Monitor:
 
         self.rl, self.rec, self.scen, self.roles = rl, rec, scen, roles
         self.Ts = scen.Ts
+        self.samples = reads_samples(self.Ts)
         self.window_s = window_s
         self.match = TrackingMatcher()
         self.decoders = {f"{x}:{d}": Decoder() for x in ("tx", "rx") for d in ("ms", "sm")}  # sealed: read unchecked
@@ -210,9 +226,12 @@ class Monitor:
             for k, v in zip(t.k, t.cols.get("x_s", []), strict=False):
                 if v is not None:
                     self.x_s[k] = v
+        pair = None if self.samples else {"operator": ("x_m", self.match.master), "slave": ("x_s", self.match.slave)}.get(role)
         for i, k in enumerate(t.k):
             row = {n: c[i] for n, c in t.cols.items()}
             self.last[role].update({n: v for n, v in row.items() if v is not None})
+            if pair is not None and row.get(pair[0]) is not None:
+                self._tracking(pair[1](k, row[pair[0]]), cols)
             if keep is not None:
                 keep[k] = row
                 touched.add(k)
@@ -237,11 +256,11 @@ class Monitor:
             return
         self.tx_t[d].setdefault(s.k, t_arr)
         if isinstance(s, MasterSample):
-            out = self.match.master(s.k, s.x_m)
+            self._tracking(self.match.master(s.k, s.x_m), cols)
         elif isinstance(s, SlaveSample):
-            out = self.match.slave(s.k, s.x_s)
-        else:
-            return
+            self._tracking(self.match.slave(s.k, s.x_s), cols)
+
+    def _tracking(self, out: list[tuple[str, int, float]], cols: Any) -> None:
         for name, k, v in out:
             cols.add(f"/tracking/{name}", k, v)
             if name == "error":
@@ -317,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.set())
     inbox = _Inbox()
-    subs = _subscribe(session, keys, roles, inbox, args.direct)
+    subs = _subscribe(session, keys, roles, inbox, args.direct, reads_samples(scen.Ts))
     mon = Monitor(rec, scen, roles, window)
     print(f"teleop monitor: watching teleop/{args.name} (recording {rid})", file=sys.stderr, flush=True)
     t_end = time.time() + (args.max_s if args.max_s is not None else scen.duration + 120.0)
@@ -394,9 +413,13 @@ def _set_sinks(args: argparse.Namespace, rec: Any, rid: str) -> Any:
     return viewer
 
 
-def _subscribe(session: Any, keys: Keys, roles: tuple[str, ...], inbox: _Inbox, direct: bool) -> list[Any]:
-    """Telemetry of every role and the samples as sent (and, through a channel, as relayed)."""
+def _subscribe(session: Any, keys: Keys, roles: tuple[str, ...], inbox: _Inbox, direct: bool,
+               samples: bool = True) -> list[Any]:
+    """Telemetry of every role and (samples: see reads_samples) the samples as sent (and, through a
+    channel, as relayed)."""
     subs = [session.declare_subscriber(telemetry_key(keys.prefix, r), inbox.cb(f"tel:{r}")) for r in roles]
+    if not samples:
+        return subs
     subs += [session.declare_subscriber(keys.ms_tx, inbox.cb("tx:ms")),
              session.declare_subscriber(keys.sm_tx, inbox.cb("tx:sm"))]
     if not direct:

@@ -1,0 +1,156 @@
+"""What the 1 kHz loops no longer pay for (issue 9): deferred quantiles in checkpoints, the O(1)
+late-memory test, telemetry padding, the protocol's fast path, the channel's wake-ups, the status
+rate in a hold, the npz written in pieces, and the heap/GIL settings before a loop. Each checks the
+new code gives what the old did."""
+
+from __future__ import annotations
+
+import gc
+import heapq
+import io
+import math
+import sys
+import threading
+import time
+import types
+from collections import deque
+
+import numpy as np
+import pytest
+from teleop.shared.core.impairments import Impairment, ImpairmentConfig
+from teleop.shared.core.metrics import summary_stats
+from teleop.shared.core.playout import RECENT_KEY, VALUES_KEY, Stats, resolve_quantiles
+from teleop.shared.core.protocol import DecodeError, MasterSample, decode, encode
+from teleop.shared.runtime.rt import PeriodStats, prepare_loop
+from teleop.shared.runtime.telemetry import TelemetryBuffer, unpack
+
+
+def test_deferred_quantiles_resolve_to_the_same_summary() -> None:
+    rng = np.random.default_rng(1)
+    s = Stats(window=500)
+    p = PeriodStats(1e-3, window=300)
+    for i, x in enumerate(rng.normal(size=2000)):
+        s.add(float(x))
+        p.record(i * 1e-3, i * 1e-3 + abs(x) * 1e-4, i * 1e-3 + 2e-4)
+    for now, later in ((s.summary(), s.summary(defer=True)), (p.summary(), p.summary(defer=True))):
+        parked = later.get("period_error_ms", later)
+        assert parked["median"] is None and RECENT_KEY in parked
+        doc = {"a": [later], "b": {"c": later}}
+        resolve_quantiles(doc)
+        assert doc["a"][0] == now and RECENT_KEY not in parked
+        assert list(doc["a"][0]) == list(now)  # the same key order in the JSON
+    assert Stats().summary(defer=True)["median"] is None  # empty: nothing parked, nothing to do
+    imp = Impairment(ImpairmentConfig(delay_s=0.02), seed=1)
+    for seq in range(1, 50):
+        imp.process(seq, seq * 1e-3, seq * 1e-3 + 1e-4, seq * 1e-3)
+    deferred = imp.stats(defer=True)
+    assert VALUES_KEY in deferred["delay"]
+    assert resolve_quantiles(deferred) == imp.stats()
+    assert resolve_quantiles(deferred)["delay"] == summary_stats(imp._delays)
+
+
+def test_late_recently_is_the_old_scan() -> None:
+    from teleop.shared.core.supervisor import LinkSupervisor, SupervisorConfig
+
+    rng = np.random.default_rng(2)
+    for resume in (1, 3, 20):
+        sup = LinkSupervisor(SupervisorConfig(resume_samples=resume), Ts=0.001, role="slave")
+        for n in range(3000):
+            if rng.random() < 0.05:
+                sup.note_late(n, int(rng.integers(1, 4)))
+            horizon = sup.cfg.late_memory_s / sup.Ts
+            old = sum(1 for m in sup._late_at if n - m <= horizon) >= max(2, sup.cfg.resume_samples)
+            assert sup.late_recently(n) == old, (resume, n)
+
+
+def test_telemetry_pads_columns_some_rows_lack() -> None:
+    buf = TelemetryBuffer("slave", 0.001, every=100)
+    rows = [{"x_s": 0.0, "clock_offset": 1.0}, {"x_s": 1.0}, {"x_s": 2.0}, {"x_s": 3.0, "clock_offset": 2.0},
+            {"x_s": 4.0}]
+    for n, r in enumerate(rows):
+        assert buf.add(n, r) is None
+    t = unpack(buf.take())
+    assert t.cols == {"x_s": [0.0, 1.0, 2.0, 3.0, 4.0], "clock_offset": [1.0, None, None, 2.0, None]}
+
+
+@pytest.mark.parametrize("value, reason", [(math.nan, "non_finite"), (math.inf, "non_finite"),
+                                           (1e9, "out_of_range"), (True, "wrong_type"), ("1", "wrong_type")])
+def test_the_fast_path_still_refuses_what_it_did(value: object, reason: str) -> None:
+    with pytest.raises(ValueError, match=reason):
+        encode(MasterSample(seq=1, k=1, t_send=1.0, x_m=value, v_m=0.0, F_h=0.0, F_e_felt=0.0))  # type: ignore[arg-type]
+    good = MasterSample(seq=2, k=2, t_send=1.5, x_m=-0.25, v_m=3, F_h=0.0, F_e_felt=-1.0)
+    back = decode(encode(good))
+    assert back == MasterSample(seq=2, k=2, t_send=1.5, x_m=-0.25, v_m=3.0, F_h=0.0, F_e_felt=-1.0)
+    assert type(back.v_m) is float
+    with pytest.raises(DecodeError):
+        decode(encode(good).replace(b"\xa1k\x02", b"\xa1k\xcb\x40\x00\x00\x00\x00\x00\x00\x00"))  # k = 2.0
+
+
+class _CountingCondition(threading.Condition):
+    notified = 0
+
+    def notify(self, n: int = 1) -> None:
+        type(self).notified += 1
+        super().notify(n)
+
+
+def test_the_channel_wakes_its_forwarder_only_when_the_earliest_release_moves() -> None:
+    from teleop.channel.emulator import Direction
+    from teleop.shared.core.protocol import Decoder
+
+    d = Direction.__new__(Direction)
+    d.Ts, d.cap, d._n, d.pending_max = 0.001, 4096, 0, 0
+    d.heap, d.refused = [], {"future_t_send": 0, "pending_full": 0}
+    d.dropped_k, d.duplicated_k = deque(maxlen=10), deque(maxlen=10)
+    d.decoder = Decoder()
+    d.imp = Impairment(ImpairmentConfig(delay_s=0.02), seed=1)
+    d.cv = _CountingCondition()
+    now = time.time()
+
+    def arrive(k: int, t_send: float) -> None:
+        payload = encode(MasterSample(seq=k, k=k, t_send=t_send, x_m=0.0, v_m=0.0, F_h=0.0, F_e_felt=0.0))
+        Direction._on_sample(d, types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda: payload)))
+
+    for k in range(1, 6):  # a constant delay: each release comes after the earliest waiting one
+        arrive(k, now + k * 1e-3)
+    assert len(d.heap) == 5 and _CountingCondition.notified == 1  # only the first, into an empty heap
+    arrive(6, now - 0.01)  # sent earlier than all of them (a reordering): its release is the earliest
+    assert _CountingCondition.notified == 2 and heapq.nsmallest(1, d.heap)[0][3] == 6
+
+
+def test_status_rate_in_a_hold_is_every_tick_at_20_hz_and_every_10_ms_at_1_khz() -> None:
+    from teleop.shared.runtime.node import RoleRun
+
+    slow, fast = types.SimpleNamespace(Ts=0.05), types.SimpleNamespace(Ts=0.001)
+    assert [RoleRun.status_due(slow, n, True) for n in range(5)] == [True] * 5
+    assert [n for n in range(100) if RoleRun.status_due(slow, n, False)] == list(range(0, 100, 10))
+    assert [n for n in range(200) if RoleRun.status_due(fast, n, True)] == list(range(0, 200, 10))
+
+
+def test_npz_written_in_pieces_is_what_np_savez_writes(tmp_path) -> None:
+    from teleop.shared.runtime.node import _write_npz
+
+    rng = np.random.default_rng(4)
+    arrays = {"x_s": rng.normal(size=60_000), "state": np.zeros(3), "empty": np.zeros(0), "k": np.arange(5)}
+    _write_npz(tmp_path / "slave.npz", arrays)
+    ref = io.BytesIO()
+    np.savez(ref, **arrays)
+    ref.seek(0)
+    got, want = np.load(tmp_path / "slave.npz"), np.load(ref)
+    assert got.files == want.files
+    for k in want.files:
+        assert got[k].dtype == want[k].dtype
+        np.testing.assert_array_equal(got[k], want[k])
+    assert [p.name for p in tmp_path.iterdir()] == ["slave.npz"]  # the temp file was renamed
+
+
+def test_prepare_loop_freezes_the_heap_and_scales_the_switch_interval() -> None:
+    before = sys.getswitchinterval()
+    try:
+        assert prepare_loop(0.001) == pytest.approx(1e-4) and sys.getswitchinterval() == pytest.approx(1e-4)
+        assert gc.get_freeze_count() > 1000
+        assert prepare_loop(0.05) == pytest.approx(5e-3)
+        assert prepare_loop(10.0) == pytest.approx(5e-3)
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(before)
