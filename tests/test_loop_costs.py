@@ -9,6 +9,7 @@ import gc
 import heapq
 import io
 import math
+import os
 import sys
 import threading
 import time
@@ -154,3 +155,106 @@ def test_prepare_loop_freezes_the_heap_and_scales_the_switch_interval() -> None:
     finally:
         gc.unfreeze()
         sys.setswitchinterval(before)
+
+
+def test_ring_tail_is_the_most_recent_values_in_order() -> None:
+    from teleop.shared.core.playout import ring_tail
+
+    rng = np.random.default_rng(5)
+    for size in (1, 7, 64):
+        ring, head, ref = np.zeros(size), 0, deque(maxlen=size)
+        for n in range(1, 3 * size + 3):
+            x = float(rng.normal())
+            ring[head], head = x, (head + 1) % size
+            ref.append(x)
+            for last in (None, 1, size // 2 or 1, size, size + 5):
+                want = list(ref) if last is None else list(ref)[-last:]
+                assert ring_tail(ring, head, n, last).tolist() == want, (size, n, last)
+
+
+def test_a_checkpoint_summary_covers_the_deferred_window_the_final_one_all() -> None:
+    from teleop.shared.core.playout import DEFERRED_WINDOW
+
+    s = Stats(window=3 * DEFERRED_WINDOW)
+    x = np.arange(2 * DEFERRED_WINDOW, dtype=float)
+    for v in x:
+        s.add(float(v))
+    part = resolve_quantiles(s.summary(defer=True))
+    assert part["window"] == DEFERRED_WINDOW and part["median"] == np.median(x[-DEFERRED_WINDOW:])
+    assert s.summary()["median"] == np.median(x) and s.summary()["window"] == 3 * DEFERRED_WINDOW
+    assert part["n"] == s.summary()["n"] and part["max"] == x.max()  # exact over the whole run either way
+
+
+def test_the_gate_opens_only_between_ticks_with_room_and_gives_up_on_a_stopped_loop() -> None:
+    from teleop.shared.runtime.rt import Ticker
+
+    Ts, need = 0.002, 0.0008
+    tk = Ticker(time.time() + 0.05, Ts)
+    stop = threading.Event()
+
+    def loop() -> None:
+        n = 0
+        while not stop.is_set():
+            tk.wait(n)
+            t_end = time.monotonic() + 0.0008  # a tick's work
+            while time.monotonic() < t_end:
+                pass
+            tk.done()
+            n += 1
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    time.sleep(0.1)
+    rooms = []
+    for _ in range(50):
+        tk.gate(need)
+        rooms.append((tk.between.is_set(), tk._due - time.monotonic()))
+    stop.set()
+    th.join(1)
+    # the GIL may have delayed this thread by up to a switch interval (5 ms) after the check
+    assert sum(b and r >= need - 0.0005 for b, r in rooms) >= 45, rooms
+    t0 = time.monotonic()
+    tk.gate(need, give_up_s=0.05)  # the loop has stopped: its next tick never comes
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_links_auto_is_direct_at_1_khz_and_the_monitor_stays_a_client() -> None:
+    import argparse
+
+    from teleop.shared.commands.orchestrate import _child_cmd, resolve_links
+
+    assert resolve_links("auto", 0.001) == "direct" and resolve_links("auto", 0.05) == "router"
+    assert resolve_links("router", 0.001) == "router" and resolve_links("direct", 0.05) == "direct"
+    a = argparse.Namespace(scenario="lan-1khz", duration=1.0, no_channel=False, playout_h=None, insecure=False,
+                           realtime=False, allow_hold=False, force_csv=None, seed=1, channel_config=None,
+                           links_resolved="direct")
+    from pathlib import Path
+
+    for role in ("operator", "channel", "slave"):
+        cmd = _child_cmd(role, a, "tcp/127.0.0.1:7447", "s", Path("/tmp/p"), "rid", None)
+        assert cmd[cmd.index("--mode") + 1] == "peer" and cmd[cmd.index("--listen") + 1] == "tcp/127.0.0.1:0"
+        assert cmd[cmd.index("--connect") + 1] == "tcp/127.0.0.1:7447"
+    mon = _child_cmd("monitor", a, "tcp/127.0.0.1:7447", "s", Path("/tmp/p"), "rid", None)
+    assert mon[mon.index("--mode") + 1] == "client" and "--listen" not in mon
+
+
+def test_the_checkpoint_writer_thread_drops_one_priority_below_the_control_path() -> None:
+    from teleop.shared.runtime.rt import lower_this_thread
+
+    out: dict = {}
+
+    def body() -> None:
+        out["other"] = lower_this_thread()  # SCHED_OTHER: nothing to lower
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        except OSError:
+            return
+        out["fifo"] = lower_this_thread()
+        out["now"] = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(5)
+    assert out["other"] is None
+    if "fifo" in out:  # root here and in CI; an unprivileged run checks the SCHED_OTHER case only
+        assert out["fifo"] == 9 and out["now"] == (os.SCHED_FIFO, 9)

@@ -114,6 +114,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "docs/rerun.md for viewing from another machine)")
     p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--links", choices=("auto", "router", "direct"), default="auto",
+                   help="how the samples travel: through the router, or direct between the operator, channel "
+                        "and slave (Zenoh peers on 127.0.0.1; the router still introduces them and serves "
+                        "the monitor); auto: direct below Ts = 5 ms (docs/one-khz.md), else router")
     add_rt_args(p)  # passed to operator, channel and slave; the orchestrator's embedded router too
 
 
@@ -172,10 +176,31 @@ class Status:
                     f"s->m {op.get('late', 0)}/{op.get('lost', 0)}")
 
 
+DIRECT_BELOW_TS = 0.005  # s: `--links auto` is direct from 200 Hz up
+
+
+def resolve_links(links: str, Ts: float) -> str:
+    """--links auto|router|direct -> router | direct.
+
+    Through the router every sample costs the router process a read and a write per hop, twice
+    (operator -> router -> channel -> router -> slave): at 1 kHz about 0.45 of a core, on a machine
+    whose two cores the four control processes already need. Direct, the operator, channel and slave
+    are Zenoh peers that the router introduces to each other (its gossip); the samples go
+    peer to peer over loopback, and the router carries only the monitor's telemetry and the control
+    messages. `teleop run` is one machine: the peers listen on 127.0.0.1 only, and the samples are
+    still sealed. Deployments across machines keep the router path, where its ACL applies."""
+    if links == "auto":
+        return "direct" if Ts < DIRECT_BELOW_TS else "router"
+    return links
+
+
 def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts: Path, rid: str,
                rerun_url: str | None, instance: int = 1) -> list[str]:
     cmd = [sys.executable, "-m", "teleop.shared.cli", role, "--scenario", str(a.scenario), "--name", name,
            "--mode", "client", "--connect", endpoint]
+    if role != "monitor" and getattr(a, "links_resolved", "router") == "direct":
+        cmd[cmd.index("client")] = "peer"
+        cmd += ["--listen", "tcp/127.0.0.1:0"]
     if a.duration is not None:
         cmd += ["--duration", str(a.duration)]
     if role == "monitor":
@@ -230,6 +255,7 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
 
 def run(a: argparse.Namespace) -> int:
     scen, notes = check_inputs(a)
+    a.links_resolved = resolve_links(a.links, scen.Ts)
     warn("run", notes)
     try:
         out = OutDir.claim(a.out, scen.name, overwrite=a.overwrite)
@@ -352,7 +378,8 @@ class _Run:
 
     def run_info(self) -> dict:
         """What a monitor, a recorder or a test needs to attach (never the key)."""
-        return {"session_name": self.name, "router_endpoint": self.endpoint, "sealed": self.auth is not None,
+        return {"session_name": self.name, "router_endpoint": self.endpoint,
+                "links": getattr(self.a, "links_resolved", "router"), "sealed": self.auth is not None,
                 "insecure": self.auth is None, "key_id": self.auth.key_id.hex() if self.auth is not None else None}
 
     # ---- helpers ----------------------------------------------------------------------------------
@@ -476,6 +503,7 @@ class _Run:
         (self.out / "attach.json").write_text(json.dumps(info, indent=2) + "\n")
         print(f"teleop run: session {self.name} on router {self.endpoint}, "
               + (f"sealed (key id {info['key_id']})" if info["sealed"] else "UNSEALED (--insecure)")
+              + ("; samples direct between the processes (--links)" if info["links"] == "direct" else "")
               + f"; attach: {self.out / 'attach.json'}", file=sys.stderr, flush=True)
         self.sig = sig = _Signals()
         self.realtime: dict = {"requested": False}

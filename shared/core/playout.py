@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -83,24 +84,39 @@ class Stats:
         self._ring[self._i] = x
         self._i = (self._i + 1) % self._ring.size
 
-    def recent(self) -> np.ndarray:
-        """The most recent values still in the ring, oldest first."""
-        if self.n < self._ring.size:
-            return self._ring[: self.n].copy()
-        return np.concatenate([self._ring[self._i:], self._ring[: self._i]])
+    def recent(self, last: int | None = None) -> np.ndarray:
+        """The most recent values still in the ring (at most `last` of them), oldest first."""
+        return ring_tail(self._ring, self._i, self.n, last)
 
     def summary(self, defer: bool = False) -> dict[str, Any]:
         """Like metrics.summary_stats, plus `window`: median and p99 cover the most recent `window` values.
         defer: leave median and p99 to `resolve_quantiles` (the summary carries a copy of the recent
-        values): a control loop's checkpoint takes the copy, another thread does the O(window) work."""
+        values): a control loop's checkpoint takes the copy, another thread does the O(window) work.
+        A deferred summary covers at most the DEFERRED_WINDOW most recent values (its `window` says
+        so), so that the other thread's work fits between two 1 ms ticks; the final one covers all."""
         if self.n == 0:
             return {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None,
                     "window": self.window}
+        window = min(self.window, DEFERRED_WINDOW) if defer else self.window
         out = {"n": self.n, "mean": self._sum / self.n, "min": float(self.min), "median": None, "p99": None,
-               "max": float(self.max), "window": self.window}
-        return defer_quantiles(out, self.recent(), defer)
+               "max": float(self.max), "window": window}
+        return defer_quantiles(out, self.recent(window), defer)
 
 
+def ring_tail(ring: np.ndarray, head: int, n: int, last: int | None = None) -> np.ndarray:
+    """A copy of the `last` (default: all) most recent of n values written into `ring` in turn,
+    `head` being the next slot to write; oldest first."""
+    size = ring.size
+    if n < size:
+        return ring[max(0, n - last) if last is not None else 0: n].copy()
+    if last is None or last >= size:
+        return np.concatenate([ring[head:], ring[:head]])
+    if last <= head:
+        return ring[head - last: head].copy()
+    return np.concatenate([ring[size - (last - head):], ring[:head]])
+
+
+DEFERRED_WINDOW = 10_000  # values a deferred (checkpoint) median and p99 cover: ~0.15 ms each
 RECENT_KEY = "_recent"  # a deferred summary's copy of its recent values (never written out)
 VALUES_KEY = "_values"  # a deferred metrics.summary_stats: the values it is to summarise
 
@@ -111,24 +127,29 @@ def defer_quantiles(out: dict[str, Any], recent: np.ndarray, defer: bool) -> dic
     return out if defer else resolve_quantiles(out)
 
 
-def resolve_quantiles(doc: Any) -> Any:
+def resolve_quantiles(doc: Any, before: Callable[[], None] | None = None) -> Any:
     """Fill in place every deferred summary in doc (nested dicts and lists): median and p99 of the
     parked recent values, or a whole metrics.summary_stats of parked values ({VALUES_KEY: values});
-    the parked values are removed. Returns doc."""
+    the parked values are removed. `before` is called before each (a writer thread waits there
+    for the control loop's idle time). Returns doc."""
     if isinstance(doc, dict):
         r = doc.pop(RECENT_KEY, None)
         if r is not None:
+            if before is not None:
+                before()
             doc["median"], doc["p99"] = float(np.median(r)), float(np.percentile(r, 99))
         values = doc.pop(VALUES_KEY, None)
         if values is not None:
+            if before is not None:
+                before()
             doc.update(summary_stats(values))
         for v in doc.values():
             if isinstance(v, (dict, list)):
-                resolve_quantiles(v)
+                resolve_quantiles(v, before)
     elif isinstance(doc, list):
         for v in doc:
             if isinstance(v, (dict, list)):
-                resolve_quantiles(v)
+                resolve_quantiles(v, before)
     return doc
 
 

@@ -44,7 +44,14 @@ from ..core.scenario import Scenario, load
 from .frontdoor import seconds
 from .liveness import Liveness
 from .results import ResultsServer, open_run_folder, run_id
-from .rt import WallWatch, add_rt_args, prepare_loop, realtime_from_args, wall_minus_monotonic
+from .rt import (
+    WallWatch,
+    add_rt_args,
+    lower_this_thread,
+    prepare_loop,
+    realtime_from_args,
+    wall_minus_monotonic,
+)
 from .rt import sleep as rt_sleep
 from .session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
 from .telemetry import TelemetryPublisher, telemetry_key
@@ -203,6 +210,7 @@ class Node:
         self._ckpt_t = -float("inf")
         self._ckpt_ms: list[float] = []
         self._ckpt = _CheckpointWriter(self._write)  # serialises and writes off the loop thread
+        self.loop_gate: Callable[[], None] | None = None  # the control loop's Ticker.gate, once it runs
         self.liveness = Liveness(self.session, self.keys.name, role, ROLES)  # token teleop/<name>/alive/<role>
         self.on_close(self.liveness.close)
         self.realtime = realtime_from_args(args, role)  # --realtime: SCHED_FIFO + mlockall, docs/liveness-and-clocks.md
@@ -487,8 +495,21 @@ class Node:
         return True
 
     def _write(self, doc: dict, traces: dict[str, np.ndarray] | None) -> None:
+        """Serialise and write doc (and traces). A checkpoint (partial) does it in short pieces,
+        each after loop_gate (set by the control loop: its Ticker.gate) or at least a GIL switch point,
+        so the loop's process never waits behind it: 5-6 ms of this thread's CPU per checkpoint at
+        1 kHz, which in one go delayed the loop's ticks by up to 10 ms every second."""
         assert self.out is not None
-        resolve_quantiles(doc)
+        partial = bool(doc.get("partial"))
+
+        def piece() -> None:
+            gate = self.loop_gate if partial else None  # read each time: None once the loop has ended
+            if gate is not None:
+                gate()
+            else:
+                time.sleep(0)
+
+        resolve_quantiles(doc, piece)
         self.out.mkdir(parents=True, exist_ok=True)
         events = list(doc.get("events") or [])
         events += [e for e in list(self.events) if e not in events]
@@ -497,10 +518,14 @@ class Node:
                               "loop_ms_max": max(self._ckpt_ms, default=0.0),
                               "loop_ms_mean": sum(self._ckpt_ms) / len(self._ckpt_ms) if self._ckpt_ms else 0.0,
                               "write_errors": self._ckpt.errors}
-        _atomic_write(self.out / f"{self.stem}.json",
-                      (json.dumps(doc, indent=2, default=_jsonable) + "\n").encode())
+        chunks = []
+        for i, c in enumerate(json.JSONEncoder(indent=2, default=_jsonable).iterencode(doc)):
+            if i % 512 == 0:
+                piece()
+            chunks.append(c)
+        _atomic_write(self.out / f"{self.stem}.json", ("".join(chunks) + "\n").encode())
         if traces is not None:
-            _write_npz(self.out / f"{self.stem}.npz", traces)
+            _write_npz(self.out / f"{self.stem}.npz", traces, piece)
 
     def announce_start(self, start: Start, every_s: float = 0.5) -> None:
         """Leader: republish the start (same epoch, same steps) every every_s until close(), so a
@@ -558,6 +583,7 @@ class _CheckpointWriter:
             with self._cv:
                 while self._pending is None and not self._closed:
                     self._cv.wait()
+                lower_this_thread()  # --realtime set every thread to the control path's priority
                 if self._closed:
                     return
                 job, self._pending = self._pending, None
@@ -638,12 +664,16 @@ class RoleRun:
             print(f"teleop {self.node.role}: no start message (is the leader running?)", file=sys.stderr)
             return 4
         self.begin(start)
+        self.node.loop_gate = self.ticker.gate  # checkpoints are written in the loop's idle time
         prepare_loop(self.Ts)
         self._cpu0 = resource.getrusage(resource.RUSAGE_SELF)  # the run's own CPU, not the design's
-        for n in range(self.N):
-            if self.node.stop.is_set():
-                break
-            self.tick(n)
+        try:
+            for n in range(self.N):
+                if self.node.stop.is_set():
+                    break
+                self.tick(n)
+        finally:
+            self.node.loop_gate = None  # a checkpoint still being written need not wait for ticks
         return self.finish()
 
     def begin(self, start: Start) -> None:
@@ -760,28 +790,29 @@ class _Yielding:
 
     PIECE = 1 << 16
 
-    def __init__(self, f: Any) -> None:
+    def __init__(self, f: Any, before: Callable[[], None] | None = None) -> None:
         self.f = f
+        self.before = before or (lambda: time.sleep(0))  # a switch point: the GIL goes to a waiting thread
 
     def write(self, data: Any) -> int:
         mv = memoryview(data).cast("B")
         for i in range(0, len(mv), self.PIECE):
+            self.before()
             self.f.write(mv[i:i + self.PIECE])
-            time.sleep(0)  # a switch point: the GIL goes to a waiting thread (the control loop)
         return len(mv)
 
     def flush(self) -> None:
         pass
 
 
-def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def _write_npz(path: Path, arrays: dict[str, np.ndarray], before: Callable[[], None] | None = None) -> None:
     """np.savez's format (an uncompressed zip of .npy files, read by np.load), written atomically and
-    in pieces that never hold the GIL for long (see _Yielding)."""
+    in pieces that never hold the GIL for long (see _Yielding), `before` called before each."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
         for name, a in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as w:
-                np.lib.format.write_array(_Yielding(w), np.asanyarray(a), allow_pickle=False)
+                np.lib.format.write_array(_Yielding(w, before), np.asanyarray(a), allow_pickle=False)
     os.replace(tmp, path)
 
 

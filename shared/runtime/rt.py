@@ -24,7 +24,7 @@ from typing import Any, overload
 
 import numpy as np
 
-from ..core.playout import defer_quantiles
+from ..core.playout import DEFERRED_WINDOW, defer_quantiles, ring_tail
 
 RECENT_WINDOW = 100_000  # period errors kept for the median and p99 (100 s at 1 kHz, 83 min at 20 Hz)
 
@@ -104,10 +104,11 @@ class PeriodStats:
         if n == 0:
             s: dict[str, Any] = {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None}
         else:
-            recent = self._ring[: min(n, self._ring.size)] * 1e3
+            recent = (ring_tail(self._ring, self._head, n, DEFERRED_WINDOW) if defer
+                      else self._ring[: min(n, self._ring.size)]) * 1e3
             s = defer_quantiles({"n": n, "mean": self._sum / n * 1e3, "min": self._min * 1e3, "median": None,
                                  "p99": None, "max": self._max * 1e3}, recent, defer)
-        s["window"] = self.window  # median and p99 cover the most recent `window` ticks
+        s["window"] = min(self.window, DEFERRED_WINDOW) if defer else self.window  # median, p99: the most recent
         return {"ticks": n, "missed_deadlines": self.missed, "period_error_ms": s, "clock": "monotonic"}
 
 
@@ -227,6 +228,7 @@ class Ticker:
             self._watch.observe(diff + m, m)
         self._events: list[dict] = []
         self._n = 0
+        self.between = threading.Event()  # set while the loop waits for its next tick (see gate)
 
     def due(self, n: int) -> float:
         """Due time of tick n on the monotonic clock."""
@@ -236,6 +238,7 @@ class Ticker:
         """Sleep until tick n is due; returns the actual start time (monotonic)."""
         self._n = n
         self._due = self.epoch + n * self.Ts
+        self.between.set()
         while True:
             remaining = self._due - self.clock()
             if remaining <= 0:
@@ -246,10 +249,27 @@ class Ticker:
             # spin's length, which at Ts = 1 ms makes samples late. Spinning only the last SPIN_S
             # keeps a 1 kHz loop off a whole core (it spun whenever < 2 ms remained, i.e. always).
             self._sleep(remaining - self.spin_s if remaining > self.spin_s + 0.0001 else 0.0)
+        self.between.clear()
         self._start = self.clock()
         if self._watch is not None:
             self._check_wall()
         return self._start
+
+    GATE_S = 0.0004  # room a background piece of work needs before the next tick
+
+    def gate(self, need_s: float = GATE_S, give_up_s: float = 0.1) -> None:
+        """For another thread of the loop's process: return when the loop is between ticks with at
+        least need_s before the next one, so that a short piece of work (well under need_s) done
+        then never makes the loop wait for the GIL. After give_up_s without such a moment (a loop
+        that never waits, a stopped loop) it returns anyway."""
+        end = self.clock() + give_up_s
+        while self.clock() < end:
+            if not self.between.wait(max(end - self.clock(), 0.0)):
+                return
+            room = self._due - self.clock()
+            if room >= need_s and self.between.is_set():
+                return
+            self._sleep(max(room, 0.0) + 5e-5)  # past this tick's start: wait for the next gap
 
     def done(self) -> float:
         end = self.clock()
@@ -319,6 +339,25 @@ def request_realtime(priority: int = 10, lock_memory: bool = True, threads: str 
         _lock_memory(out)
     out["description"] = describe_realtime(out)
     return out
+
+
+def lower_this_thread() -> int | None:
+    """A background thread of a --realtime process (the checkpoint writer): one SCHED_FIFO
+    priority below the control path, so that any control thread of any of our processes preempts
+    it. At the same priority, its 5-6 ms of CPU per checkpoint at 1 kHz took a core from the channel
+    for that long, and the samples relayed meanwhile came ~0.5-1 ms later (late ones every second).
+    Returns the priority set, or None (not SCHED_FIFO/RR, or already at the lowest)."""
+    try:
+        policy = os.sched_getscheduler(0)
+        if policy not in (os.SCHED_FIFO, os.SCHED_RR):
+            return None
+        prio = os.sched_getparam(0).sched_priority
+        if prio <= os.sched_get_priority_min(policy):
+            return None
+        os.sched_setscheduler(0, policy, os.sched_param(prio - 1))
+        return prio - 1
+    except (OSError, AttributeError):
+        return None
 
 
 def _set_fifo(out: dict[str, Any], priority: int, threads: str) -> None:
