@@ -258,3 +258,30 @@ def test_the_checkpoint_writer_thread_drops_one_priority_below_the_control_path(
     assert out["other"] is None
     if "fifo" in out:  # root here and in CI; an unprivileged run checks the SCHED_OTHER case only
         assert out["fifo"] == 9 and out["now"] == (os.SCHED_FIFO, 9)
+
+
+def test_big_traces_go_with_a_checkpoint_at_most_once_per_interval_times_their_mib() -> None:
+    from pathlib import Path
+
+    from teleop.shared.runtime.node import Node
+
+    got: list[tuple[int, bool, int | None]] = []
+    node = types.SimpleNamespace(
+        out=Path("/nonexistent"), CHECKPOINT_S=0.05, _ckpt_t=-math.inf, _traces_t=-math.inf, _traces_n=None,
+        _ckpt_ms=[], _n=None,
+        _ckpt=types.SimpleNamespace(submit=lambda doc, tr: got.append((doc["steps"], tr is not None,
+                                                                        doc.get("traces_steps")))))
+    big = {"x": np.zeros(2**19)}  # 4 MiB: at most every 4 x 0.05 s
+    for n in range(10):
+        assert Node.checkpoint(node, n, lambda defer: {"role": "t"}, lambda: big)
+        time.sleep(0.06)
+    with_traces = [n for n, t, _ in got if t]
+    assert with_traces[0] == 0 and 2 <= len(with_traces) <= 4, got
+    assert all(ts == max(w for w in with_traces if w <= n) for n, _, ts in got)  # says which rows are on disk
+    small, got[:] = {"x": np.zeros(1000)}, []
+    node._traces_t = -math.inf
+    for n in range(4):
+        node._ckpt_t = -math.inf
+        Node.checkpoint(node, n, lambda defer: {"role": "t"}, lambda: small)
+        time.sleep(0.06)
+    assert [t for _, t, _ in got] == [True] * 4  # under 1 MiB (20 Hz): every checkpoint, as before

@@ -208,6 +208,8 @@ class Node:
         self.events: list[dict] = []  # see event()
         self._n: int | None = None  # the last step passed to checkpoint()
         self._ckpt_t = -float("inf")
+        self._traces_t = -float("inf")
+        self._traces_n: int | None = None
         self._ckpt_ms: list[float] = []
         self._ckpt = _CheckpointWriter(self._write)  # serialises and writes off the loop thread
         self.loop_gate: Callable[[], None] | None = None  # the control loop's Ticker.gate, once it runs
@@ -480,7 +482,12 @@ class Node:
         tens of missed deadlines each when the loop did them). result(defer=True) leaves the medians and
         p99s to the writer thread too (playout.resolve_quantiles: 1-2 ms over 100 000-value windows, a
         missed 1 ms deadline every second when the loop did them). The loop-thread cost of each
-        checkpoint is measured ("checkpoints" in the result). True when it handed one over."""
+        checkpoint is measured ("checkpoints" in the result). True when it handed one over.
+
+        The traces go with a checkpoint at most once per CHECKPOINT_S x their size in MiB (every
+        second while under 1 MiB: at 20 Hz always; a minute of 1 kHz traces, 6.7 MB, about every 7 s),
+        so writing them costs about the same each second however long the run. Rewriting them whole
+        every second made the late samples of a 60 s 1 kHz run grow from ~6 to ~110 a second."""
         self._n = n
         now = time.monotonic()
         if self.out is None or now - self._ckpt_t < self.CHECKPOINT_S:
@@ -490,7 +497,15 @@ class Node:
         doc = dict(result(defer=True))
         doc["steps"] = n
         doc["partial"] = True
-        self._ckpt.submit(doc, traces() if traces is not None else None)
+        tr = traces() if traces is not None else None
+        if tr is not None:
+            mib = sum(a.nbytes for a in tr.values()) / 2**20
+            if now - self._traces_t < self.CHECKPOINT_S * max(1.0, mib):
+                tr = None  # the npz on disk is the previous one: its steps < the JSON's
+            else:
+                self._traces_t, self._traces_n = now, n
+            doc["traces_steps"] = self._traces_n  # the rows of the npz on disk after this checkpoint
+        self._ckpt.submit(doc, tr)
         self._ckpt_ms.append(1e3 * (time.perf_counter() - t0))
         return True
 
