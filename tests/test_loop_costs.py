@@ -45,9 +45,13 @@ def test_deferred_quantiles_resolve_to_the_same_summary() -> None:
     for seq in range(1, 50):
         imp.process(seq, seq * 1e-3, seq * 1e-3 + 1e-4, seq * 1e-3)
     deferred = imp.stats(defer=True)
-    assert VALUES_KEY in deferred["delay"]
-    assert resolve_quantiles(deferred) == imp.stats()
-    assert resolve_quantiles(deferred)["delay"] == summary_stats(imp._delays)
+    assert RECENT_KEY in deferred["delay"]
+    resolve_quantiles(deferred)
+    assert deferred["delay"].pop("window") == 10_000 and imp.stats()["delay"].pop("window") == 100_000
+    assert deferred == {**imp.stats(), "delay": {k: v for k, v in imp.stats()["delay"].items() if k != "window"}}
+    ref = summary_stats(imp._delays.recent())  # the same numbers (the streamed mean sums in order)
+    assert deferred["delay"] == pytest.approx(ref, rel=1e-12)
+    assert resolve_quantiles({VALUES_KEY: [1.0, 3.0]}) == summary_stats([1.0, 3.0])
 
 
 def test_late_recently_is_the_old_scan() -> None:

@@ -17,8 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .metrics import summary_stats
-from .playout import VALUES_KEY
+from .playout import Stats
 
 JITTER_KINDS = ("none", "uniform", "normal", "pareto")
 LOSS_KINDS = ("none", "bernoulli", "gilbert_elliott")
@@ -377,7 +376,9 @@ class Impairment:
         self._max_release = -math.inf
         self._max_seq = -1
         self._recent: deque[tuple[int, float]] = deque(maxlen=self.REORDER_RECENT)
-        self._delays: deque[float] = deque(maxlen=history)
+        # streamed: n, mean, min, max over the run, median and p99 over the `history` most recent
+        # (a deque summarised whole took O(history) under the channel's lock at every checkpoint)
+        self._delays = Stats(window=history)
         self.received = self.forwarded = self.dropped_loss = self.dropped_outage = 0
         self.duplicated = self.reordered = self.clamped = 0
 
@@ -462,13 +463,13 @@ class Impairment:
         self.reordered += overtakes
         self._max_release = max(self._max_release, r0)
         self._recent.append((seq, r0))
-        self._delays.append(times[0] - (t_send + self.offset))
+        self._delays.add(times[0] - (t_send + self.offset))
         self.forwarded += len(times)
         return times
 
     def stats(self, defer: bool = False) -> dict[str, Any]:
         """Counters; received == forwarded - duplicated + dropped_loss + dropped_outage. defer: the
-        delay statistics are left to playout.resolve_quantiles (a copy of the history is parked)."""
+        delay's median and p99 are left to playout.resolve_quantiles (Stats.summary)."""
         return {
             "received": self.received,
             "forwarded": self.forwarded,
@@ -477,7 +478,7 @@ class Impairment:
             "duplicated": self.duplicated,
             "reordered": self.reordered,
             "clamped": self.clamped,
-            "delay": {VALUES_KEY: list(self._delays)} if defer else summary_stats(self._delays),
+            "delay": self._delays.summary(defer),
         }
 
 
