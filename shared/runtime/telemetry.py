@@ -2,7 +2,7 @@
 
 The operator, channel and slave never do viewer work (no Rerun in their processes): once per
 period they append one row of numbers to a `TelemetryBuffer`; every `every` rows (about 50 ms of
-data whatever Ts: 1 row at 20 Hz, 50 rows at 1 kHz) the rows become ONE msgpack message put on
+data, at most MAX_ROWS rows: 1 row at 20 Hz, 15 rows at 1 kHz) the rows become ONE msgpack message put on
 ``teleop/<name>/telemetry/<role>`` (docs/protocol.md, "Telemetry"). The put is fire-and-forget:
 congestion control DROP and a low priority, so a slow or dead monitor costs the loop nothing but
 the packing (a few tens of microseconds per message, `bench()`), never a wait.
@@ -192,9 +192,21 @@ def _plain(o: Any) -> Any:
     raise TypeError(f"telemetry: cannot encode {type(o).__name__}")
 
 
-def every_for(Ts: float, target_s: float = 0.05) -> int:
-    """Rows per message: one message about every target_s whatever Ts (1 at 20 Hz, 50 at 1 kHz)."""
-    return max(1, round(target_s / Ts))
+# Rows per message at most: ~3 KB. With 30 or more rows (5.7 KB and up, a 1 kHz slave's 20 fields)
+# the publishing processes stalled 10-28 ms around each of their first three telemetry messages
+# once a monitor subscribed (lan-1khz: ticks 50-78, 100-117, 150-168 late; with 20 rows, 3.9 KB,
+# never); measured with the monitor discarding everything, so it is the publishing side. The cause
+# inside the Zenoh session is not identified; below the size, the first second of a 1 kHz run has
+# no stall at all.
+MAX_ROWS = 15
+
+
+def every_for(Ts: float, target_s: float = 0.05, max_rows: int = MAX_ROWS) -> int:
+    """Rows per message: one message about every target_s, and at most max_rows (1 at 20 Hz, 15 at
+    1 kHz, one message about every 15 ms)."""
+    return max(1, min(round(target_s / Ts), max_rows))
+
+
 
 
 class TelemetryPublisher:
