@@ -515,8 +515,7 @@ class _Run:
                     self._start_monitor()
                     # --realtime: the embedded router routes every sample twice per hop and competes with
                     # the loops; asked only now, so the (niced) monitor and viewer do not inherit SCHED_FIFO
-                    if not os.environ.get("NORTR"):
-                        self.realtime = realtime_from_args(self.a, "run (router)")
+                    self.realtime = realtime_from_args(self.a, "run (router)")
                     for role in self.roles:
                         self._spawn(role)
                     sig.allow()
