@@ -6,7 +6,8 @@
 (c) our processes: `teleop run` with a channel that adds no delay (delay_s = 0 both ways) and a
     playout delay of one period, so operator -> router -> channel -> router -> slave (and back) is the
     transport and the processes' own work; the receivers' reconstructed one-way delay
-    (t_arrival - t_send, the same machine clock) from summary.json, per direction.
+    (t_arrival - t_send, the same machine clock) from summary.json, per direction;
+(d) the same with `--links direct`: operator -> channel -> slave as Zenoh peers, no router hop.
 
 (a) and (b) are paced at the period of (c) (a ping every Ts, absolute deadlines), so that every hop
 starts from the same sleeping processes as in (c); each side stamps its send with time.time() and the
@@ -243,15 +244,16 @@ def _ours_files(folder: Path, Ts: float, duration: float) -> tuple[Path, Path]:
     return scen, chan
 
 
-def ours(duration: float, Ts: float, out: Path | None = None) -> dict:
-    """`teleop run` over a zero-delay channel with h = Ts; the one-way delays from summary.json."""
+def ours(duration: float, Ts: float, out: Path | None = None, links: str = "router") -> dict:
+    """`teleop run` over a zero-delay channel with h = Ts; the one-way delays from summary.json.
+    links: the samples through the router (two Zenoh hops) or direct between peers (`--links`)."""
     with tempfile.TemporaryDirectory(prefix="teleop-hop-") as tmp:
         folder = Path(tmp)
         scen, chan = _ours_files(folder, Ts, duration)
         run_dir = out if out is not None else folder / "run"
         cmd = [sys.executable, "-c", "import sys; from teleop.shared.cli import main; sys.exit(main())",
                "run", "--scenario", str(scen), "--channel-config", str(chan), "--playout-h", str(Ts),
-               "--out", str(run_dir), "--overwrite", "--quiet"]
+               "--out", str(run_dir), "--overwrite", "--quiet", "--links", links]
         t0 = time.time()
         p = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=duration + 180)
         wall = time.time() - t0
@@ -341,16 +343,18 @@ def run(hops: int | None = None, interval_s: float = 0.05, duration_s: float = 6
     _phase(out, "a_udp", bare_udp, hops, interval_s)
     _phase(out, "b_zenoh", bare_zenoh, hops, interval_s)
     _phase(out, "c_ours", ours, duration_s, interval_s)
+    _phase(out, "d_ours_direct", ours, duration_s, interval_s, None, "direct")
     out["load_end"] = _load()
-    c, b = out["c_ours"], out["b_zenoh"]
-    added = {}
-    for d, bd in (("ms", "a_to_b_ms"), ("sm", "b_to_a_ms")):
-        if d in c and c[d].get("median") is not None and b[bd].get("n"):
-            added[d] = {k: c[d][k] - b[bd][k] for k in ("median", "p99")}
-    if "ms" in c and "sm" in c and b["one_way_both_ms"].get("n"):
-        added["vs_both_directions_of_b"] = {
-            d: {k: c[d][k] - b["one_way_both_ms"][k] for k in ("median", "p99")} for d in ("ms", "sm")}
-    out["c_minus_b_ms"] = added
+    b = out["b_zenoh"]
+    for key, c in (("c_minus_b_ms", out["c_ours"]), ("d_minus_b_ms", out["d_ours_direct"])):
+        added = {}
+        for d, bd in (("ms", "a_to_b_ms"), ("sm", "b_to_a_ms")):
+            if d in c and c[d].get("median") is not None and b[bd].get("n"):
+                added[d] = {k: c[d][k] - b[bd][k] for k in ("median", "p99")}
+        if "ms" in c and "sm" in c and b["one_way_both_ms"].get("n"):
+            added["vs_both_directions_of_b"] = {
+                d: {k: c[d][k] - b["one_way_both_ms"][k] for k in ("median", "p99")} for d in ("ms", "sm")}
+        out[key] = added
     return out
 
 

@@ -486,8 +486,9 @@ class Node:
 
         The traces go with a checkpoint at most once per CHECKPOINT_S x their size in MiB (every
         second while under 1 MiB: at 20 Hz always; a minute of 1 kHz traces, 6.7 MB, about every 7 s),
-        so writing them costs about the same each second however long the run. Rewriting them whole
-        every second made the late samples of a 60 s 1 kHz run grow from ~6 to ~110 a second."""
+        so writing them costs about the same each second however long the run (whole every second,
+        the writer's work grew to ~7 MB a second by the end of a 60 s 1 kHz run; the growth of late
+        samples seen then had another cause, the channel's delay summary, see docs/one-khz.md)."""
         self._n = n
         now = time.monotonic()
         if self.out is None or now - self._ckpt_t < self.CHECKPOINT_S:
@@ -522,7 +523,7 @@ class Node:
             if gate is not None:
                 gate()
             else:
-                time.sleep(0)
+                rt_sleep(0)  # os.sched_yield without the GIL (time.sleep(0) is EINVAL under libfaketime)
 
         resolve_quantiles(doc, piece)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -807,7 +808,7 @@ class _Yielding:
 
     def __init__(self, f: Any, before: Callable[[], None] | None = None) -> None:
         self.f = f
-        self.before = before or (lambda: time.sleep(0))  # a switch point: the GIL goes to a waiting thread
+        self.before = before or (lambda: rt_sleep(0))  # a switch point: the GIL goes to a waiting thread
 
     def write(self, data: Any) -> int:
         mv = memoryview(data).cast("B")
