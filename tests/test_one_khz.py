@@ -92,9 +92,10 @@ def test_lan_1khz_tracks_far_below_the_lag(offline):
 
 
 def test_short_distributed_lan_1khz_run(tmp_path):
-    """3 s at 1 kHz through the channel with --realtime. The goal (0 late, exact) is not met on 2 cores:
-    the four SCHED_FIFO processes need ~1.9 cores (docs/one-khz.md, "Status of the fixes"); measured
-    8-12 % of samples late, 0 lost, loop p99 0.9-3 ms, while another test suite ran on the machine.
+    """3 s at 1 kHz through the channel with --realtime, the samples direct between the processes
+    (`--links auto`). The goal (0 late, exact) is not met on 2 cores (docs/one-khz.md, "Where the 1 kHz
+    runs stand": 1-2 % late, 0 lost, loop p99 0.3-0.5 ms in 10-60 s runs on an idle machine; 8-12 %
+    late and p99 0.9-3 ms before, measured while another test suite ran).
     What must hold: every tick runs, every step is accounted for, the late samples are concealed
     with the command bounded by the actuator limit, the loops keep their period, and a run with
     nothing late is exact against `teleop sim`."""
@@ -105,7 +106,7 @@ def test_short_distributed_lan_1khz_run(tmp_path):
     assert (out / "summary.json").exists(), r.stdout + r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert r.returncode == 0, r.stdout + r.stderr
-    assert s["steps"] == 3000
+    assert s["steps"] == 3000 and s["links"] == "direct"
     bad = {}
     for d in ("ms", "sm"):
         x = s[d]
