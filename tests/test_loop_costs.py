@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from teleop.shared.core.impairments import Impairment, ImpairmentConfig
 from teleop.shared.core.metrics import summary_stats
-from teleop.shared.core.playout import RECENT_KEY, VALUES_KEY, Stats, resolve_quantiles
+from teleop.shared.core.playout import RECENT_KEY, Stats, resolve_quantiles
 from teleop.shared.core.protocol import DecodeError, MasterSample, decode, encode
 from teleop.shared.runtime.rt import PeriodStats, prepare_loop
 from teleop.shared.runtime.telemetry import TelemetryBuffer, unpack
@@ -51,7 +51,6 @@ def test_deferred_quantiles_resolve_to_the_same_summary() -> None:
     assert deferred == {**imp.stats(), "delay": {k: v for k, v in imp.stats()["delay"].items() if k != "window"}}
     ref = summary_stats(imp._delays.recent())  # the same numbers (the streamed mean sums in order)
     assert deferred["delay"] == pytest.approx(ref, rel=1e-12)
-    assert resolve_quantiles({VALUES_KEY: [1.0, 3.0]}) == summary_stats([1.0, 3.0])
 
 
 def test_late_recently_is_the_old_scan() -> None:

@@ -29,8 +29,6 @@ from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
-from .metrics import summary_stats
-
 ACCEPTED = "accepted"  # stored under its k until the take of k
 DUPLICATE = "duplicate"  # same k already seen (waiting, taken, or arrived late): the first copy wins
 STALE = "stale"  # k already consumed or skipped by the consumer (a late arrival is stale): dropped
@@ -118,7 +116,6 @@ def ring_tail(ring: np.ndarray, head: int, n: int, last: int | None = None) -> n
 
 DEFERRED_WINDOW = 10_000  # values a deferred (checkpoint) median and p99 cover: ~0.15 ms each
 RECENT_KEY = "_recent"  # a deferred summary's copy of its recent values (never written out)
-VALUES_KEY = "_values"  # a deferred metrics.summary_stats: the values it is to summarise
 
 
 def defer_quantiles(out: dict[str, Any], recent: np.ndarray, defer: bool) -> dict[str, Any]:
@@ -129,8 +126,7 @@ def defer_quantiles(out: dict[str, Any], recent: np.ndarray, defer: bool) -> dic
 
 def resolve_quantiles(doc: Any, before: Callable[[], None] | None = None) -> Any:
     """Fill in place every deferred summary in doc (nested dicts and lists): median and p99 of the
-    parked recent values, or a whole metrics.summary_stats of parked values ({VALUES_KEY: values});
-    the parked values are removed. `before` is called before each (a writer thread waits there
+    parked recent values, which are removed. `before` is called before each (a writer thread waits there
     for the control loop's idle time). Returns doc."""
     if isinstance(doc, dict):
         r = doc.pop(RECENT_KEY, None)
@@ -138,11 +134,6 @@ def resolve_quantiles(doc: Any, before: Callable[[], None] | None = None) -> Any
             if before is not None:
                 before()
             doc["median"], doc["p99"] = float(np.median(r)), float(np.percentile(r, 99))
-        values = doc.pop(VALUES_KEY, None)
-        if values is not None:
-            if before is not None:
-                before()
-            doc.update(summary_stats(values))
         for v in doc.values():
             if isinstance(v, (dict, list)):
                 resolve_quantiles(v, before)

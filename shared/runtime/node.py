@@ -585,6 +585,7 @@ class _CheckpointWriter:
         self._pending: tuple[dict, dict[str, np.ndarray] | None] | None = None
         self._closed = False
         self.errors = 0
+        self._lowered = False
         self._thread = threading.Thread(target=self._run, name="checkpoint-writer", daemon=True)
         self._thread.start()
 
@@ -599,7 +600,9 @@ class _CheckpointWriter:
             with self._cv:
                 while self._pending is None and not self._closed:
                     self._cv.wait()
-                lower_this_thread()  # --realtime set every thread to the control path's priority
+                if not self._lowered:  # --realtime set every thread to the control path's priority
+                    lower_this_thread()
+                    self._lowered = True
                 if self._closed:
                     return
                 job, self._pending = self._pending, None
@@ -792,8 +795,12 @@ def _ignore_signal(_signum: int, _frame: Any) -> None:
     """The Python-level handler of the stop signals (Node.install_signals): the wakeup fd does the work."""
 
 
+def _tmp_for(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = _tmp_for(path)
     tmp.write_bytes(data)
     os.replace(tmp, path)
 
@@ -824,7 +831,7 @@ class _Yielding:
 def _write_npz(path: Path, arrays: dict[str, np.ndarray], before: Callable[[], None] | None = None) -> None:
     """np.savez's format (an uncompressed zip of .npy files, read by np.load), written atomically and
     in pieces that never hold the GIL for long (see _Yielding), `before` called before each."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = _tmp_for(path)
     with open(tmp, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
         for name, a in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as w:

@@ -104,8 +104,7 @@ class PeriodStats:
         if n == 0:
             s: dict[str, Any] = {"n": 0, "mean": None, "min": None, "median": None, "p99": None, "max": None}
         else:
-            recent = (ring_tail(self._ring, self._head, n, DEFERRED_WINDOW) if defer
-                      else self._ring[: min(n, self._ring.size)]) * 1e3
+            recent = ring_tail(self._ring, self._head, n, DEFERRED_WINDOW if defer else None) * 1e3
             s = defer_quantiles({"n": n, "mean": self._sum / n * 1e3, "min": self._min * 1e3, "median": None,
                                  "p99": None, "max": self._max * 1e3}, recent, defer)
         s["window"] = min(self.window, DEFERRED_WINDOW) if defer else self.window  # median, p99: the most recent
@@ -344,9 +343,10 @@ def request_realtime(priority: int = 10, lock_memory: bool = True, threads: str 
 def lower_this_thread() -> int | None:
     """A background thread of a --realtime process (the checkpoint writer): one SCHED_FIFO
     priority below the control path, so that any control thread of any of our processes preempts
-    it. At the same priority, its 5-6 ms of CPU per checkpoint at 1 kHz took a core from the channel
-    for that long, and the samples relayed meanwhile came ~0.5-1 ms later (late ones every second).
-    Returns the priority set, or None (not SCHED_FIFO/RR, or already at the lowest)."""
+    it: at the same priority its 5-6 ms of CPU per checkpoint at 1 kHz competes with the channel's
+    forwarding for a core (reasoning; in 10 s lan-1khz runs the effect was within the run-to-run
+    noise). Call once per thread: each call lowers by one more. Returns the priority set, or None
+    (not SCHED_FIFO/RR, or already at the lowest)."""
     try:
         policy = os.sched_getscheduler(0)
         if policy not in (os.SCHED_FIFO, os.SCHED_RR):
