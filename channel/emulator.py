@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(node: Node) -> int:
     args, scen = node.args, node.scen
-    cfg = load_channel_config(args.channel_config, scen.delay_ms, scen.delay_sm)
+    cfg = load_channel_config(args.channel_config, *scen.channel_delays)
     node.install_signals()
     dirs = _directions(node, cfg)
     start = node.wait_start()

@@ -30,7 +30,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         from .core.impairments import load_channel_config
 
         try:
-            load_channel_config(args.channel_config, scen.delay_ms, scen.delay_sm)
+            load_channel_config(args.channel_config, *scen.channel_delays)
         except ValueError as e:
             print(f"teleop sim: {e}", file=sys.stderr)
             return 2

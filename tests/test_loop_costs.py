@@ -239,6 +239,11 @@ def test_links_auto_is_direct_at_1_khz_and_the_monitor_stays_a_client() -> None:
         assert cmd[cmd.index("--connect") + 1] == "tcp/127.0.0.1:7447"
     mon = _child_cmd("monitor", a, "tcp/127.0.0.1:7447", "s", Path("/tmp/p"), "rid", None)
     assert mon[mon.index("--mode") + 1] == "client" and "--listen" not in mon
+    # --pin auto's plan becomes each pinned child's --cpus; the others get none
+    a.cpus_plan = {"operator": [0], "slave": [1]}
+    for role, want in (("operator", "0"), ("slave", "1"), ("channel", None), ("monitor", None)):
+        cmd = _child_cmd(role, a, "tcp/127.0.0.1:7447", "s", Path("/tmp/p"), "rid", None)
+        assert (cmd[cmd.index("--cpus") + 1] if "--cpus" in cmd else None) == want, (role, cmd)
 
 
 def test_the_checkpoint_writer_thread_drops_one_priority_below_the_control_path() -> None:

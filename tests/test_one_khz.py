@@ -91,12 +91,33 @@ def test_lan_1khz_tracks_far_below_the_lag(offline):
     assert m["saturated"] == 0
 
 
+@pytest.mark.parametrize("name", ["lan-1khz", "paper-1-1khz"])
+def test_the_1khz_channel_leaves_a_transport_margin_that_changes_nothing_in_the_loop(name):
+    """The 1 kHz built-ins' channel emulates h - 10 ms (room for the processes' own transport); the
+    playout still releases at h, so the loop through the channel model (samples 10 ms early, waiting
+    in the mailbox) is the loop of constant delay lines, to the last bit."""
+    from teleop.shared.core.impairments import load_channel_config
+
+    scen = replace(builtin()[name], duration=1.5)
+    assert scen.transport_margin == 0.01
+    assert scen.channel_delays == pytest.approx((scen.delay_ms - 0.01, scen.delay_sm - 0.01))
+    assert builtin()["paper-1"].channel_delays == (1.0, 1.0)  # 20 Hz: the channel emulates h exactly
+    ch = load_channel_config(None, *scen.channel_delays)
+    assert ch["ms"].delay_s == pytest.approx(scen.delay_ms - 0.01)
+    plain = simulate(scen, check=False, poles=False).traces
+    through = simulate(scen, check=False, poles=False, channel=ch).traces
+    moving = float(np.max(np.abs(plain["x_m"])))
+    assert moving > 1e-4  # the master moves within the run, so the comparison means something
+    for key in ("x_s", "u_s", "x_m", "F_e_felt"):
+        np.testing.assert_array_equal(through[key], plain[key])
+
+
 def test_short_distributed_lan_1khz_run(tmp_path):
     """3 s at 1 kHz through the channel with --realtime, the samples direct between the processes
-    (`--links auto`). The goal (0 late, exact) is not met on 2 cores (docs/one-khz.md, "Where the 1 kHz
-    runs stand": 1-2 % late, 0 lost, loop p99 0.3-0.5 ms in 10-60 s runs on an idle machine; 8-12 %
-    late and p99 0.9-3 ms before, measured while another test suite ran).
-    What must hold: every tick runs, every step is accounted for, the late samples are concealed
+    (`--links auto`), operator and slave on a core each (`--pin auto`), the channel 10 ms below h
+    (`transport_margin`). On the idle 2-core machine such runs have had 0 late and period error p99
+    0.16-0.23 ms (docs/one-khz.md, "Pinning"); the bounds below are generous because the machine may be
+    loaded. What must hold: every tick runs, every step is accounted for, any late sample is concealed
     with the command bounded by the actuator limit, the loops keep their period, and a run with
     nothing late is exact against `teleop sim`."""
     out = tmp_path / "out"
@@ -107,6 +128,10 @@ def test_short_distributed_lan_1khz_run(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert r.returncode == 0, r.stdout + r.stderr
     assert s["steps"] == 3000 and s["links"] == "direct"
+    if len(os.sched_getaffinity(0)) >= 2:  # --pin auto: what was planned is what each process got
+        assert set(s["cpus"]) >= {"operator", "slave"} and s["cpus"]["operator"] != s["cpus"]["slave"]
+        for role, cpus in s["cpus"].items():
+            assert s["realtime"][role]["cpus"]["cpus"] == cpus and "error" not in s["realtime"][role]["cpus"]
     bad = {}
     for d in ("ms", "sm"):
         x = s[d]

@@ -233,3 +233,96 @@ def test_request_realtime_never_raises_unprivileged():
     print(f"\nwithout capabilities: {r['description']}")
     assert r["sched"] == "SCHED_OTHER" and r["errors"]["sched"].startswith("EPERM")
     assert not r["mlockall"] and r["errors"]["mlockall"].startswith("ENOMEM")
+
+
+# ---- CPU affinity (--cpus, teleop run --pin) ---------------------------------------------------------
+@pytest.mark.parametrize("text,allowed,want", [
+    ("1", {0, 1}, {1}), ("0,1", {0, 1}, {0, 1}), ("2-3", {0, 1, 2, 3}, {2, 3}), (" 0, 2-3 ", {0, 1, 2, 3}, {0, 2, 3}),
+])
+def test_parse_cpus(text, allowed, want):
+    from teleop.shared.runtime.rt import parse_cpus
+
+    assert parse_cpus(text, allowed) == frozenset(want)
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("x", r"'x' is not a CPU list: write e.g. 1, 0,2 or 2-3 \(this process may use 0,1\)"),
+    ("", "is not a CPU list"),
+    ("3-1", r"'3-1' is not a range of CPU numbers"),
+    ("-1", "is not a CPU list"),
+    ("2", r"CPU 2 not available to this process; it may use 0,1"),
+    ("0-3", r"CPU 2,3 not available"),
+])
+def test_parse_cpus_refuses_with_what_to_change(text, msg):
+    from teleop.shared.runtime.rt import parse_cpus
+
+    with pytest.raises(ValueError, match=msg):
+        parse_cpus(text, {0, 1})
+
+
+PIN_CHILD = r"""
+import json, os, sys, threading
+from teleop.shared.runtime.rt import pin_process
+ev = threading.Event()
+t = threading.Thread(target=ev.wait, daemon=True)
+t.start()                       # a thread that exists before the pinning
+cpu = int(sys.argv[1])
+r = pin_process(frozenset({cpu}))
+late = {}
+def body():
+    late["cpus"] = sorted(os.sched_getaffinity(0))
+t2 = threading.Thread(target=body)
+t2.start(); t2.join()          # a thread started afterwards
+tasks = {int(x): sorted(os.sched_getaffinity(int(x))) for x in os.listdir("/proc/self/task")}
+print(json.dumps({"r": r, "late": late["cpus"], "tasks": list(tasks.values())}))
+"""
+
+
+def test_pin_process_pins_every_thread_and_those_started_later():
+    """What pin_process says is what the kernel reports for every thread of the process, the ones that
+    were there before and one started afterwards."""
+    cpu = max(os.sched_getaffinity(0))
+    p = subprocess.run([sys.executable, "-c", PIN_CHILD, str(cpu)], capture_output=True, text=True, timeout=60,
+                       check=True)
+    out = json.loads(p.stdout)
+    assert out["r"]["cpus"] == [cpu] and "error" not in out["r"]
+    assert out["r"]["threads_pinned"] >= 2  # the main thread and the waiting one
+    assert out["late"] == [cpu]
+    assert all(t == [cpu] for t in out["tasks"]), out["tasks"]
+
+
+def test_cpus_option_on_a_role_pins_it_and_says_so(capsys):
+    """--cpus of the role commands: pinned (in this process, then restored), one line says so, the
+    result's real-time record carries it; without --realtime the scheduling is not touched."""
+    import argparse
+
+    from teleop.shared.runtime.rt import add_rt_args, realtime_from_args
+
+    p = argparse.ArgumentParser()
+    add_rt_args(p)
+    before = os.sched_getaffinity(0)
+    cpu = max(before)
+    try:
+        r = realtime_from_args(p.parse_args(["--cpus", str(cpu)]), "slave")
+        assert os.sched_getaffinity(0) == {cpu}
+    finally:
+        os.sched_setaffinity(0, before)
+    assert r["requested"] is False and r["cpus"]["cpus"] == [cpu]
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("teleop slave: realtime: not requested") and f"pinned to CPU {cpu} (" in line
+    assert realtime_from_args(p.parse_args([]), "slave") == {"requested": False}
+    with pytest.raises(SystemExit):
+        p.parse_args(["--cpus", str(max(before) + 64)])
+    assert "not available to this process" in capsys.readouterr().err
+
+
+def test_pin_auto_plans_a_core_each_for_operator_and_slave_at_1_khz():
+    from teleop.shared.commands.orchestrate import plan_cpus
+
+    assert plan_cpus("auto", True, 0.001, {0, 1}) == {"operator": [0], "slave": [1]}  # the channel free
+    assert plan_cpus("auto", True, 0.001, {2, 3, 5}) == {"operator": [2], "slave": [3], "channel": [5]}
+    assert plan_cpus("auto", True, 0.001, set(range(8))) == {"operator": [0], "slave": [1], "channel": [2]}
+    assert plan_cpus("auto", True, 0.05, {0, 1}) == {}    # 20 Hz: as before
+    assert plan_cpus("auto", False, 0.001, {0, 1}) == {}  # only with --realtime
+    assert plan_cpus("auto", True, 0.001, {0}) == {}      # one CPU: nothing to share out
+    assert plan_cpus("none", True, 0.001, {0, 1, 2}) == {}

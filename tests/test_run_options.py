@@ -15,11 +15,15 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 def test_realtime_reaches_every_child() -> None:
+    """The control loops get --rt-priority itself, the channel (and the router) one below: they yield a
+    core to a loop whose tick is due (orchestrate.rt_priority_of)."""
     a = _args("--realtime", "--rt-priority", "20", "--rt-threads", "caller")
-    for role in ("operator", "channel", "slave"):
+    for role, prio in (("operator", "20"), ("channel", "19"), ("slave", "20")):
         cmd = orchestrate._child_cmd(role, a, "tcp/127.0.0.1:1", "n", Path("/tmp/p"), "rid", None)
         i = cmd.index("--realtime")
-        assert cmd[i + 1:i + 5] == ["--rt-priority", "20", "--rt-threads", "caller"], cmd
+        assert cmd[i + 1:i + 5] == ["--rt-priority", prio, "--rt-threads", "caller"], cmd
+    assert orchestrate.rt_priority_of("router", 20) == 19
+    assert orchestrate.rt_priority_of("channel", 1) == 1  # never below SCHED_FIFO's lowest
 
 
 def test_no_realtime_unless_asked() -> None:

@@ -155,6 +155,9 @@ def test_toml_scenario_and_csv_force(tmp_path):
     ("dgpc = 3\n", r"dgpc = 3: must be a table"),
     ("plant = 3\n", r"plant = 3: must be a table"),
     ("[force]\nprofile = 3\n", r"\[force\] takes exactly one of"),
+    ("transport_margin = 1.5\n", r"transport_margin = 1.5 s must be between 0 and min\(delay_ms, delay_sm\) = 1.0"),
+    ("transport_margin = -0.01\n", r"transport_margin = -0.01 s must be between 0"),
+    ('transport_margin = "5 ms"\n', r"transport_margin = '5 ms' must be a number"),
 ])
 def test_bad_scenarios_are_refused(tmp_path, body, msg):
     p = tmp_path / "bad.toml"

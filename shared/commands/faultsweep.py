@@ -32,7 +32,8 @@ def _gap_channel(scen: Scenario, direction: str, L: int, t0: float) -> dict[str,
     Ts = scen.Ts
     # the sample of state k is sent at (k - 1) Ts: a window centred between sends drops exactly L
     win = ((t0 - Ts / 2, t0 + L * Ts - Ts / 2),)
-    ch = {"ms": ImpairmentConfig(delay_s=scen.delay_ms), "sm": ImpairmentConfig(delay_s=scen.delay_sm)}
+    d_ms, d_sm = scen.channel_delays
+    ch = {"ms": ImpairmentConfig(delay_s=d_ms), "sm": ImpairmentConfig(delay_s=d_sm)}
     ch[direction] = replace(ch[direction], outages=win)
     return ch
 

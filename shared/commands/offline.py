@@ -70,7 +70,7 @@ def run_to_dir(scen: Scenario, out: Path, force_csv: Path | None = None, figure:
     if channel_config is not None:
         from ..core.impairments import load_channel_config
 
-        channel = load_channel_config(channel_config, scen.delay_ms, scen.delay_sm)
+        channel = load_channel_config(channel_config, *scen.channel_delays)
     res = simulate(scen, channel=channel, seed=seed)
     out.mkdir(parents=True, exist_ok=True)
     metrics = metrics_of(res)

@@ -118,7 +118,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how the samples travel: through the router, or direct between the operator, channel "
                         "and slave (Zenoh peers on 127.0.0.1; the router still introduces them and serves "
                         "the monitor); auto: direct below Ts = 5 ms (docs/one-khz.md), else router")
-    add_rt_args(p)  # passed to operator, channel and slave; the orchestrator's embedded router too
+    p.add_argument("--pin", choices=("auto", "none"), default="auto",
+                   help="CPU affinity of the processes; auto: with --realtime below Ts = 5 ms, the operator and "
+                        "the slave a core each, the channel a third if there is one (docs/one-khz.md, "
+                        "\"Pinning\"); none: the scheduler places every thread")
+    add_rt_args(p, cpus=False)  # passed to operator, channel and slave; the orchestrator's embedded router too
 
 
 class Status:
@@ -194,6 +198,32 @@ def resolve_links(links: str, Ts: float) -> str:
     return links
 
 
+def rt_priority_of(role: str, priority: int) -> int:
+    """--rt-priority P: the control loops (operator, slave) get P; the channel and the embedded router
+    P - 1 (at least 1). The network emulation and the router then yield a core to a control loop
+    whose tick is due instead of making it wait until they block: at 1 kHz on 2 cores the loops'
+    period error p99 went from 0.21-0.24 to 0.09-0.10 ms and the channel's forward error p99 from
+    0.67 to 1.5 ms, within the scenarios' transport margin (docs/one-khz.md, "Priorities")."""
+    return priority if role in ("operator", "slave") else max(1, priority - 1)
+
+
+def plan_cpus(pin: str, realtime: bool, Ts: float, allowed: set[int]) -> dict[str, list[int]]:
+    """--pin auto|none -> the CPUs of each process that gets pinned (role -> CPUs; the others are free).
+
+    auto pins only with --realtime below Ts = 5 ms and at least 2 CPUs: operator and slave a CPU
+    each, the channel a third when there is one; the router and the (niced) monitor stay free, and
+    the scheduler puts them where the pinned ones leave room. On 2 CPUs the channel stays free too:
+    pinned next to the operator or the slave it overloaded that core (measured, docs/one-khz.md,
+    "Pinning")."""
+    if pin == "none" or not realtime or Ts >= DIRECT_BELOW_TS or len(allowed) < 2:
+        return {}
+    c = sorted(allowed)
+    plan = {"operator": [c[0]], "slave": [c[1]]}
+    if len(c) >= 3:
+        plan["channel"] = [c[2]]
+    return plan
+
+
 def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts: Path, rid: str,
                rerun_url: str | None, instance: int = 1) -> list[str]:
     cmd = [sys.executable, "-m", "teleop.shared.cli", role, "--scenario", str(a.scenario), "--name", name,
@@ -203,6 +233,9 @@ def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts
         cmd += ["--listen", "tcp/127.0.0.1:0"]
     if a.duration is not None:
         cmd += ["--duration", str(a.duration)]
+    cpus = getattr(a, "cpus_plan", {}).get(role)
+    if cpus:
+        cmd += ["--cpus", ",".join(map(str, cpus))]
     if role == "monitor":
         cmd += ["--save", str(parts / "monitor.rrd"), "--out", str(parts.parent), "--recording-id", rid]
         if rerun_url:
@@ -220,7 +253,7 @@ def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts
     if getattr(a, "insecure", False) and role != "channel":
         cmd += ["--insecure"]  # else the key ring is in the environment (ENV_KEY), never on the command line
     if getattr(a, "realtime", False):
-        cmd += ["--realtime", "--rt-priority", str(a.rt_priority), "--rt-threads", a.rt_threads]
+        cmd += ["--realtime", "--rt-priority", str(rt_priority_of(role, a.rt_priority)), "--rt-threads", a.rt_threads]
     if role == "slave" and getattr(a, "allow_hold", False):
         cmd += ["--allow-hold"]
     if role == "operator" and a.force_csv is not None:
@@ -240,7 +273,7 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
     if a.no_channel and (a.channel_config is not None or a.restart_channel_after is not None):
         raise ValueError("--channel-config and --restart-channel-after need the channel; drop --no-channel")
     if not a.no_channel:
-        load_channel_config(a.channel_config, scen.delay_ms, scen.delay_sm)
+        load_channel_config(a.channel_config, *scen.channel_delays)
     if a.sample_key is not None:
         if getattr(a, "insecure", False):
             raise ValueError("--insecure and --sample-key exclude each other: drop one")
@@ -256,6 +289,8 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
 def run(a: argparse.Namespace) -> int:
     scen, notes = check_inputs(a)
     a.links_resolved = resolve_links(a.links, scen.Ts)
+    a.cpus_plan = plan_cpus(getattr(a, "pin", "auto"), getattr(a, "realtime", False), scen.Ts,
+                            set(os.sched_getaffinity(0)))
     warn("run", notes)
     try:
         out = OutDir.claim(a.out, scen.name, overwrite=a.overwrite)
@@ -379,7 +414,8 @@ class _Run:
     def run_info(self) -> dict:
         """What a monitor, a recorder or a test needs to attach (never the key)."""
         return {"session_name": self.name, "router_endpoint": self.endpoint,
-                "links": getattr(self.a, "links_resolved", "router"), "sealed": self.auth is not None,
+                "links": getattr(self.a, "links_resolved", "router"), "cpus": getattr(self.a, "cpus_plan", {}),
+                "sealed": self.auth is not None,
                 "insecure": self.auth is None, "key_id": self.auth.key_id.hex() if self.auth is not None else None}
 
     # ---- helpers ----------------------------------------------------------------------------------
@@ -515,7 +551,9 @@ class _Run:
                     self._start_monitor()
                     # --realtime: the embedded router routes every sample twice per hop and competes with
                     # the loops; asked only now, so the (niced) monitor and viewer do not inherit SCHED_FIFO
-                    self.realtime = realtime_from_args(self.a, "run (router)")
+                    self.realtime = realtime_from_args(
+                        argparse.Namespace(**{**vars(self.a), "rt_priority": rt_priority_of("router", self.a.rt_priority)}),
+                        "run (router)")
                     for role in self.roles:
                         self._spawn(role)
                     sig.allow()

@@ -36,6 +36,9 @@ class Scenario:
     model: PlantParams = field(default_factory=PlantParams)   # the controller's model of them
     delay_ms: float = 1.0   # true master -> slave delay (s)
     delay_sm: float = 1.0   # true slave -> master delay (s)
+    # the channel's emulated one-way delay stays this far below delay_ms / delay_sm unless a channel
+    # config says otherwise: room for the processes' own transport within h (docs/one-khz.md, "Margin")
+    transport_margin: float = 0.0
     controller: Controller = "dgpc"
     force: ForceProfile = field(default_factory=lambda: ForceProfile.named("paper"))
     pd: PDGains = field(default_factory=PDGains)
@@ -54,6 +57,12 @@ class Scenario:
     def samples(self, delay: float) -> int:
         return round(delay / self.Ts)
 
+    @property
+    def channel_delays(self) -> tuple[float, float]:
+        """The channel's default emulated delays (m->s, s->m): delay_ms / delay_sm less the transport
+        margin. The playout still releases at delay_ms / delay_sm, so the loop is the same."""
+        return self.delay_ms - self.transport_margin, self.delay_sm - self.transport_margin
+
     def validate(self) -> None:
         self.dgpc.validate()
         self.plant.validate()
@@ -68,10 +77,17 @@ class Scenario:
             v = getattr(self, name)
             if v < 0 or abs(v / self.Ts - round(v / self.Ts)) > 1e-9:
                 problems.append(f"{name} = {v} s must be a non-negative multiple of Ts = {self.Ts} s")
+        m = self.transport_margin
+        if not (m >= 0 and m <= min(self.delay_ms, self.delay_sm)):
+            problems.append(f"transport_margin = {m} s must be between 0 and min(delay_ms, delay_sm) = "
+                            f"{min(self.delay_ms, self.delay_sm)} s")
         if self.controller not in ("dgpc", "pd", "openloop"):
             problems.append(f"controller = {self.controller!r}: use dgpc, pd or openloop")
         if problems:
             raise ValueError(f"scenario {self.name!r}: " + "; ".join(problems))
+
+
+MARGIN_1K = 0.01  # s: the 1 kHz built-ins' transport_margin (10 periods)
 
 
 def _paper1() -> Scenario:
@@ -111,17 +127,22 @@ def builtin() -> dict[str, Scenario]:
         # 1 kHz (docs/one-khz.md): the paper's horizons and weight scaled to the same time spans, Hw, Hp,
         # Hu = 0.25, 0.5, 0.3 s, and R = 0.25 (50 ms / 1 ms)^6 (per-sample w: the same trade-off in
         # continuous time, so the same tracking poles); the supervisor counts 20 missed periods (20 ms).
+        # The channel emulates h - 10 ms: h covers the network and the processes' own transport, whose
+        # stalls reach 7 ms on the shared 2-core machine (docs/one-khz.md, "Margin"); at 20 Hz the
+        # period of slack (50 ms) covers them with no margin.
         "paper-1-1khz": replace(p1, name="paper-1-1khz", duration=60.0, dgpc=dgpc_1k, supervisor=sup_1k,
+                                transport_margin=MARGIN_1K,
                                 description="paper-1 at 1 kHz: Ts = 1 ms, h = 1 s (d = 1000), "
-                                            "(Hw,Hp,Hu,R,Q) = (250,500,300,3.90625e9,1)"),
+                                            "(Hw,Hp,Hu,R,Q) = (250,500,300,3.90625e9,1); network 0.99 s"),
         "lan-1khz": replace(p1, name="lan-1khz", duration=60.0, dgpc=replace(dgpc_1k, h=0.02), delay_ms=0.02,
-                            delay_sm=0.02, supervisor=sup_1k,
-                            description="1 kHz over a LAN: Ts = 1 ms, h = 20 ms (d = 20), paper-1-1khz's tuning"),
+                            delay_sm=0.02, supervisor=sup_1k, transport_margin=MARGIN_1K,
+                            description="1 kHz over a LAN: Ts = 1 ms, h = 20 ms (d = 20), paper-1-1khz's tuning; "
+                                        "network 10 ms"),
     }
     return s
 
 
-_TOP = {"name", "description", "duration", "delay_ms", "delay_sm", "controller", "base", "dgpc", "plant",
+_TOP = {"name", "description", "duration", "delay_ms", "delay_sm", "transport_margin", "controller", "base", "dgpc", "plant",
         "model", "force", "pd", "limits", "supervisor", "force_predictor"}
 
 
@@ -176,7 +197,7 @@ def _take(table: dict[str, Any], cls: type, where: str, base: Any) -> Any:
 
 
 _TOP_TYPES: dict[str, Any] = {"name": str, "description": str, "duration": float, "delay_ms": float,
-                              "delay_sm": float, "controller": Controller, "base": str}
+                              "delay_sm": float, "transport_margin": float, "controller": Controller, "base": str}
 
 
 def _plant(table: dict[str, Any], where: str, base: PlantParams) -> PlantParams:
@@ -212,7 +233,7 @@ def from_toml(path: str | Path) -> Scenario:
     if scen is None:
         raise ValueError(f"scenario file {path}: base = {base_name!r} is not a built-in scenario")
     scen = replace(scen, name=data.get("name", path.stem), description=data.get("description", ""))
-    for key in ("duration", "delay_ms", "delay_sm", "controller"):
+    for key in ("duration", "delay_ms", "delay_sm", "transport_margin", "controller"):
         if key in data:
             scen = replace(scen, **{key: data[key]})
     if "dgpc" in data:

@@ -474,7 +474,58 @@ def describe_realtime(r: dict) -> str:
     return "realtime: " + "; ".join(parts)
 
 
-def add_rt_args(p: argparse.ArgumentParser) -> None:
+# ------------------------------------------------------------------------------------ CPU affinity
+def parse_cpus(text: str, allowed: set[int] | None = None) -> frozenset[int]:
+    """'1', '0,2', '2-3', '0,2-3' -> the CPU numbers; ValueError saying what to change. allowed: the
+    CPUs this process may use (default: its affinity now); a CPU outside it is refused."""
+    if allowed is None:
+        allowed = set(os.sched_getaffinity(0))
+    have = _cpu_list(allowed)
+    cpus: set[int] = set()
+    for part in str(text).split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if sep else int(a)
+        except ValueError:
+            raise ValueError(f"{text!r} is not a CPU list: write e.g. 1, 0,2 or 2-3 (this process may use {have})"
+                             ) from None
+        if lo < 0 or hi < lo:
+            raise ValueError(f"{text!r}: {part.strip()!r} is not a range of CPU numbers (e.g. 2-3)")
+        cpus.update(range(lo, hi + 1))
+    outside = sorted(cpus - set(allowed))
+    if outside:
+        raise ValueError(f"{text!r}: CPU {_cpu_list(set(outside))} not available to this process; it may use {have}")
+    return frozenset(cpus)
+
+
+def _cpu_list(cpus: set[int] | frozenset[int]) -> str:
+    return ",".join(str(c) for c in sorted(cpus))
+
+
+def pin_process(cpus: frozenset[int] | set[int]) -> dict[str, Any]:
+    """Restrict every thread of this process to cpus (threads started later inherit it from the
+    thread that starts them). Returns {"cpus": [...], "threads_pinned": n} or with "error".
+
+    Why (docs/one-khz.md, "Pinning"): at 1 kHz on 2 cores, operator and slave pinned to a core each
+    (the channel free) cut the loops' period error p99 from 0.35-0.41 to 0.20-0.23 ms and the missed
+    deadlines from 24-60 to 1-3 per 10 s: a process's threads hand the GIL to each other on one core
+    instead of waking each other across cores."""
+    out: dict[str, Any] = {"cpus": sorted(cpus), "threads_pinned": 0}
+    try:
+        n = 0
+        for tid in _task_ids():
+            try:
+                os.sched_setaffinity(tid, cpus)
+                n += 1
+            except ProcessLookupError:  # a thread that just ended
+                pass
+        out["threads_pinned"] = n
+    except (OSError, AttributeError) as e:
+        out["error"] = f"{type(e).__name__}: {e}"
+    return out
+
+
+def add_rt_args(p: argparse.ArgumentParser, cpus: bool = True) -> None:
     g = p.add_argument_group("real time")
     g.add_argument("--realtime", action="store_true",
                    help="run the control loop SCHED_FIFO and lock memory (mlockall) where permitted; "
@@ -484,13 +535,34 @@ def add_rt_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rt-threads", choices=("process", "caller"), default="process",
                    help="with --realtime: every thread of the process (default; the GIL makes any thread "
                         "the loop's bottleneck) or only the control loop's thread")
+    if cpus:
+        g.add_argument("--cpus", type=_cpus_arg, default=None, metavar="LIST",
+                       help="run every thread of this process on these CPUs (e.g. 1, 0,2 or 2-3): at 1 kHz "
+                            "give the operator and the slave a core each (docs/one-khz.md, \"Pinning\"); "
+                            "recorded in the result with the real-time settings")
+
+
+def _cpus_arg(text: str) -> frozenset[int]:
+    try:
+        return parse_cpus(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def realtime_from_args(args: argparse.Namespace, role: str = "", out: Callable[[str], Any] | None = None) -> dict:
-    """`request_realtime` when `--realtime` was given (printing its one line), else {"requested": False}."""
-    if not getattr(args, "realtime", False):
+    """`request_realtime` when `--realtime` was given, `pin_process` when `--cpus` was (printing one
+    line), else {"requested": False}; the pinning, if any, is under "cpus"."""
+    cpus = getattr(args, "cpus", None)
+    if not getattr(args, "realtime", False) and cpus is None:
         return {"requested": False}
-    r = request_realtime(getattr(args, "rt_priority", 10), threads=getattr(args, "rt_threads", "process"))
+    if getattr(args, "realtime", False):
+        r = request_realtime(getattr(args, "rt_priority", 10), threads=getattr(args, "rt_threads", "process"))
+    else:
+        r = {"requested": False, "description": "realtime: not requested (SCHED_OTHER, memory not locked)"}
+    if cpus is not None:
+        r["cpus"] = pin_process(cpus)
+        r["description"] += (f"; pinned to CPU {_cpu_list(cpus)} ({r['cpus']['threads_pinned']} threads)"
+                             if "error" not in r["cpus"] else f"; pinning refused ({r['cpus']['error']})")
     line = f"teleop {role}: {r['description']}" if role else r["description"]
     if out is None:
         import sys

@@ -178,7 +178,9 @@ def scenario_markdown(scen: Any) -> str:
     d, p = scen.dgpc, scen.plant
     lines = [f"## {scen.name}", "", scen.description or "", "",
              f"- duration **{scen.duration:g} s** ({scen.steps} steps), Ts **{scen.Ts * 1e3:g} ms**",
-             f"- delay m→s / s→m: **{scen.delay_ms:g} s / {scen.delay_sm:g} s** (h)",
+             f"- delay m→s / s→m: **{scen.delay_ms:g} s / {scen.delay_sm:g} s** (h)"
+             + (f", the channel {scen.delay_ms - margin:g} s / {scen.delay_sm - margin:g} s by default"
+                if (margin := getattr(scen, "transport_margin", 0.0)) else ""),
              f"- controller **{scen.controller}**, placement {d.placement}, scaling {d.scaling}",
              f"- H_w = {d.Hw}, H_p = {d.Hp}, H_u = {d.Hu}, Q = {d.Q:g}, R = {d.R:g}"]
     for part in ("master", "slave", "env"):
