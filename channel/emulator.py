@@ -9,12 +9,12 @@ import math
 import resource
 import sys
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from pathlib import Path
 from typing import Any
 
 from ..shared.core.impairments import Impairment, ImpairmentConfig, load_channel_config
-from ..shared.core.playout import MAX_FUTURE_S, Stats
+from ..shared.core.playout import MAX_FUTURE_S, FirstByK, Stats
 from ..shared.core.protocol import Decoder
 from ..shared.runtime.node import (
     ClockTracker,
@@ -65,7 +65,7 @@ class Direction(SubscribedWorker):
         self.cap = max(self.CAP_MIN, 8 * math.ceil((cfg.delay_s + cfg.duplicate.extra_delay_s + 1.0) / self.Ts))
         self.refused: dict[str, int] = {"future_t_send": 0, "pending_full": 0}
         self.pending_max = 0
-        self.applied_by_k: OrderedDict[int, float] = OrderedDict()  # first forward of each k, recent
+        self.applied_by_k = FirstByK(self.RECENT)  # the delay of the first forward of each k, recent
         self._n = 0
         self.errors: list[float] = []  # forward time - scheduled time, recent
         self.forward_error = Stats()
@@ -122,10 +122,7 @@ class Direction(SubscribedWorker):
         if len(self.errors) > 2 * self.ERRORS_KEEP:
             del self.errors[: -self.ERRORS_KEEP]
         self.forward_error.add(error * 1e3)
-        if k not in self.applied_by_k:  # the delay actually applied, first copy of k
-            self.applied_by_k[k] = applied
-            if len(self.applied_by_k) > self.RECENT:
-                self.applied_by_k.popitem(last=False)
+        self.applied_by_k.put_first(k, applied)  # the delay actually applied, first copy of k
 
     def update_offset(self) -> None:
         if self.tracker.has_estimate():
@@ -148,11 +145,11 @@ class Direction(SubscribedWorker):
             s["pending_cap"] = self.cap
             if per_k:
                 dropped, duplicated = list(self.dropped_k), list(self.duplicated_k)
-                applied = list(self.applied_by_k.items())
+                applied = self.applied_by_k.items()  # sorted by k
             s["forward_error_ms"] = self.forward_error.summary(defer)
         if per_k:
             s["dropped_k"], s["duplicated_k"] = dropped, duplicated
-            s["applied_delay_by_k"] = {str(k): v for k, v in sorted(applied)}
+            s["applied_delay_by_k"] = {str(k): v for k, v in applied}
         s["clock"] = self.tracker.snapshot()
         return s
 

@@ -16,6 +16,7 @@ from teleop.shared.core.playout import (
     OUTCOMES,
     REJECTED,
     STALE,
+    FirstByK,
     Late,
     Mailbox,
     Stats,
@@ -419,16 +420,46 @@ def test_stats_streams_exact_extremes_and_a_recent_median():
     assert small.summary() == {**summary_stats([3.0, 1.0, 2.0]), "window": 100}
 
 
+def test_first_by_k_keeps_the_first_value_of_the_most_recent_steps():
+    """FirstByK: in order (with later copies) exactly the capped OrderedDict it replaces; reordered,
+    duplicated and with stragglers, per slot k % size the newest k with its first value. Its arrays
+    never grow (an OrderedDict rebuilt its table at 21 846, 43 691, 87 382 entries: 1-4 ms each)."""
+    ring, ref = FirstByK(64), OrderedDict()
+    for k in range(1, 5001):
+        for v in (float(k), -1.0):  # a second copy of k later: the first value is kept
+            assert ring.put_first(k, v) == (v > 0)
+            if k not in ref:
+                ref[k] = v
+                if len(ref) > 64:
+                    ref.popitem(last=False)
+    assert ring.items() == list(ref.items()) and len(ring) == 64
+    rng = np.random.default_rng(3)
+    ks = np.arange(1, 5001) + rng.integers(-3, 4, 5000)  # reordered by up to 3 steps
+    ks = np.concatenate([ks, ks[rng.integers(0, ks.size, 500)]])  # late copies, some far behind
+    ring, model = FirstByK(64), {}
+    size0 = ring._k.nbytes + ring._v.nbytes
+    for i, k in enumerate(ks.tolist()):
+        fresh = model.get(k % 64, (-1, 0.0))[0] < k
+        assert ring.put_first(k, float(i)) == fresh, (i, k)
+        if fresh:
+            model[k % 64] = (k, float(i))
+    assert ring.items() == sorted(model.values())
+    assert ring._k.nbytes + ring._v.nbytes == size0
+    with pytest.raises(ValueError, match="size must be >= 1"):
+        FirstByK(0)
+
+
 def test_channel_direction_bookkeeping_is_bounded():
     from teleop.channel.emulator import Direction
 
     d = types.SimpleNamespace(RECENT=100, ERRORS_KEEP=10, errors=[], forward_error=Stats(window=50),
-                              applied_by_k=OrderedDict())
+                              applied_by_k=FirstByK(100))
     for k in range(10_000):
         Direction._record(d, k, 1e-4 * (k % 7), 0.25)
         Direction._record(d, k, 0.0, 9.0)  # a duplicate copy: the first applied delay is kept
         assert len(d.errors) <= 20 and len(d.applied_by_k) <= 100
-    assert list(d.applied_by_k) == list(range(9900, 10_000)) and set(d.applied_by_k.values()) == {0.25}
+    items = d.applied_by_k.items()
+    assert [k for k, _ in items] == list(range(9900, 10_000)) and {v for _, v in items} == {0.25}
     assert d.forward_error.n == 20_000 and d.forward_error.max == pytest.approx(0.6)
     assert d.errors[-2:] == [1e-4 * (9999 % 7), 0.0]
 
@@ -464,7 +495,7 @@ def test_channel_direction_puts_without_holding_its_lock():
         put.append(payload)
 
     d = Direction.__new__(Direction)
-    d.errors, d.forward_error, d.applied_by_k, d.heap = [], Stats(), OrderedDict(), []
+    d.errors, d.forward_error, d.applied_by_k, d.heap = [], Stats(), FirstByK(100), []
     d.pub = types.SimpleNamespace(put=blocking_put)
     d.tracker = types.SimpleNamespace(close=lambda: None)
     d._start(FakeSession(), "src", "channel:test")
@@ -479,7 +510,8 @@ def test_channel_direction_puts_without_holding_its_lock():
     done.set()
     d.close()
     assert lock_free == [True] and put == [b"sample-7"]
-    assert list(d.applied_by_k) == [7] and d.applied_by_k[7] >= 0.25 and len(d.errors) == 1
+    ((k, applied),) = d.applied_by_k.items()
+    assert k == 7 and applied >= 0.25 and len(d.errors) == 1
 
 
 def test_playout_worker_type_checks_from_the_first_sample_and_takes_at_its_clock():

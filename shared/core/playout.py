@@ -54,6 +54,43 @@ _SKIPPED = 3  # skipped, nothing arrived (yet)
 _SKIPPED_SEEN = 4  # skipped, a copy was there (discarded) or arrived afterwards
 
 
+class FirstByK:
+    """The first value recorded for each step index k, for the `size` most recent steps: a fixed
+    ring keyed by k % size (pure, O(1), no allocation after construction).
+
+    Replaces an OrderedDict capped at `size`, whose hash table was rebuilt as it grew: at k = 21 846,
+    43 691 and 87 382 one insert took 0.9, 1.8 and 3.7 ms on an idle process, under the channel's
+    lock and with the GIL held; in the 1 kHz runs the channel then forwarded nothing for 12-18 ms at
+    43.7 s into every 60 s run, and a burst of 4-9 samples each way was late. A k older than the one
+    its slot holds (a straggler more than `size` steps behind) is not recorded."""
+
+    def __init__(self, size: int):
+        if size < 1:
+            raise ValueError(f"size must be >= 1, got {size}")
+        self._k = np.full(int(size), -1, dtype=np.int64)
+        self._v = np.zeros(int(size))
+
+    def put_first(self, k: int, value: float) -> bool:
+        """Record value for k unless k already has one (or is older than its slot's); True if recorded."""
+        i = k % self._k.size
+        held = int(self._k[i])
+        if held >= k:  # k itself (a later copy keeps the first value), or a newer step
+            return False
+        self._k[i] = k
+        self._v[i] = value
+        return True
+
+    def items(self) -> list[tuple[int, float]]:
+        """(k, value) for the recorded steps, by k."""
+        m = self._k >= 0
+        ks, vs = self._k[m], self._v[m]
+        order = np.argsort(ks, kind="stable")
+        return list(zip(ks[order].tolist(), vs[order].tolist()))
+
+    def __len__(self) -> int:
+        return int(np.count_nonzero(self._k >= 0))
+
+
 class Stats:
     """Streamed statistic of bounded memory: n, mean, min and max are exact over every value
     added; median and p99 are over the `window` most recent ones (a fixed numpy ring)."""
