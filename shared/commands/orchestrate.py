@@ -121,7 +121,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pin", choices=("auto", "none"), default="auto",
                    help="CPU affinity of the processes; auto: with --realtime below Ts = 5 ms, the operator and "
                         "the slave a core each, the channel a third if there is one (docs/one-khz.md, "
-                        "\"Pinning\"); none: the scheduler places every thread")
+                        "\"Margin, pinning and priorities\"); none: the scheduler places every thread")
     add_rt_args(p, cpus=False)  # passed to operator, channel and slave; the orchestrator's embedded router too
 
 
@@ -203,7 +203,7 @@ def rt_priority_of(role: str, priority: int) -> int:
     P - 1 (at least 1). The network emulation and the router then yield a core to a control loop
     whose tick is due instead of making it wait until they block: at 1 kHz on 2 cores the loops'
     period error p99 went from 0.21-0.24 to 0.09-0.10 ms and the channel's forward error p99 from
-    0.67 to 1.5 ms, within the scenarios' transport margin (docs/one-khz.md, "Priorities")."""
+    0.67 to 1.5 ms, within the scenarios' transport margin (docs/one-khz.md, "Margin, pinning and priorities")."""
     return priority if role in ("operator", "slave") else max(1, priority - 1)
 
 
@@ -214,7 +214,7 @@ def plan_cpus(pin: str, realtime: bool, Ts: float, allowed: set[int]) -> dict[st
     each, the channel a third when there is one; the router and the (niced) monitor stay free, and
     the scheduler puts them where the pinned ones leave room. On 2 CPUs the channel stays free too:
     pinned next to the operator or the slave it overloaded that core (measured, docs/one-khz.md,
-    "Pinning")."""
+    "Margin, pinning and priorities")."""
     if pin == "none" or not realtime or Ts >= DIRECT_BELOW_TS or len(allowed) < 2:
         return {}
     c = sorted(allowed)

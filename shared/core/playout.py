@@ -60,9 +60,9 @@ class FirstByK:
 
     Replaces an OrderedDict capped at `size`, whose hash table was rebuilt as it grew: at k = 21 846,
     43 691 and 87 382 one insert took 0.9, 1.8 and 3.7 ms on an idle process, under the channel's
-    lock and with the GIL held; in the 1 kHz runs the channel then forwarded nothing for 12-18 ms at
-    43.7 s into every 60 s run, and a burst of 4-9 samples each way was late. A k older than the one
-    its slot holds (a straggler more than `size` steps behind) is not recorded."""
+    lock and with the GIL held; in eight of ten 60 s 1 kHz runs a burst of 1-18 samples was late at
+    43.7 s (those runs' largest channel forward errors: 10-18 ms). A k older than the one its slot
+    holds (a straggler more than `size` steps behind) is not recorded."""
 
     def __init__(self, size: int):
         if size < 1:

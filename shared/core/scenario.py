@@ -37,7 +37,7 @@ class Scenario:
     delay_ms: float = 1.0   # true master -> slave delay (s)
     delay_sm: float = 1.0   # true slave -> master delay (s)
     # the channel's emulated one-way delay stays this far below delay_ms / delay_sm unless a channel
-    # config says otherwise: room for the processes' own transport within h (docs/one-khz.md, "Margin")
+    # config says otherwise: room for the processes' own transport within h (docs/one-khz.md, "Margin, pinning and priorities")
     transport_margin: float = 0.0
     controller: Controller = "dgpc"
     force: ForceProfile = field(default_factory=lambda: ForceProfile.named("paper"))
@@ -128,8 +128,9 @@ def builtin() -> dict[str, Scenario]:
         # Hu = 0.25, 0.5, 0.3 s, and R = 0.25 (50 ms / 1 ms)^6 (per-sample w: the same trade-off in
         # continuous time, so the same tracking poles); the supervisor counts 20 missed periods (20 ms).
         # The channel emulates h - 10 ms: h covers the network and the processes' own transport, whose
-        # stalls reach 7 ms on the shared 2-core machine (docs/one-khz.md, "Margin"); at 20 Hz the
-        # period of slack (50 ms) covers them with no margin.
+        # stalls reached 7 ms in the runs it was chosen from (rarer ones of 13-47 ms came later;
+        # docs/one-khz.md, "Margin, pinning and priorities"); at 20 Hz the period of slack (50 ms)
+        # covers them with no margin.
         "paper-1-1khz": replace(p1, name="paper-1-1khz", duration=60.0, dgpc=dgpc_1k, supervisor=sup_1k,
                                 transport_margin=MARGIN_1K,
                                 description="paper-1 at 1 kHz: Ts = 1 ms, h = 1 s (d = 1000), "

@@ -506,10 +506,11 @@ def pin_process(cpus: frozenset[int] | set[int]) -> dict[str, Any]:
     """Restrict every thread of this process to cpus (threads started later inherit it from the
     thread that starts them). Returns {"cpus": [...], "threads_pinned": n} or with "error".
 
-    Why (docs/one-khz.md, "Pinning"): at 1 kHz on 2 cores, operator and slave pinned to a core each
-    (the channel free) cut the loops' period error p99 from 0.35-0.41 to 0.20-0.23 ms and the missed
-    deadlines from 24-60 to 1-3 per 10 s: a process's threads hand the GIL to each other on one core
-    instead of waking each other across cores."""
+    Why (docs/one-khz.md, "Margin, pinning and priorities"): at 1 kHz on 2 cores, operator and
+    slave pinned to a core each (the channel free) cut the loops' period error p99 from 0.35-0.41 to
+    0.20-0.23 ms and the missed deadlines from 24-44 to 1-3 per 10 s. A likely reason, not measured
+    on its own: a process's threads then hand the GIL to each other on one core instead of waking
+    each other across cores."""
     out: dict[str, Any] = {"cpus": sorted(cpus), "threads_pinned": 0}
     try:
         n = 0
@@ -538,7 +539,7 @@ def add_rt_args(p: argparse.ArgumentParser, cpus: bool = True) -> None:
     if cpus:
         g.add_argument("--cpus", type=_cpus_arg, default=None, metavar="LIST",
                        help="run every thread of this process on these CPUs (e.g. 1, 0,2 or 2-3): at 1 kHz "
-                            "give the operator and the slave a core each (docs/one-khz.md, \"Pinning\"); "
+                            "give the operator and the slave a core each (docs/one-khz.md, \"Margin, pinning and priorities\"); "
                             "recorded in the result with the real-time settings")
 
 
@@ -558,7 +559,8 @@ def realtime_from_args(args: argparse.Namespace, role: str = "", out: Callable[[
     if getattr(args, "realtime", False):
         r = request_realtime(getattr(args, "rt_priority", 10), threads=getattr(args, "rt_threads", "process"))
     else:
-        r = {"requested": False, "description": "realtime: not requested (SCHED_OTHER, memory not locked)"}
+        r = {"requested": False}
+        r["description"] = describe_realtime(r)
     if cpus is not None:
         r["cpus"] = pin_process(cpus)
         r["description"] += (f"; pinned to CPU {_cpu_list(cpus)} ({r['cpus']['threads_pinned']} threads)"

@@ -179,8 +179,8 @@ def scenario_markdown(scen: Any) -> str:
     lines = [f"## {scen.name}", "", scen.description or "", "",
              f"- duration **{scen.duration:g} s** ({scen.steps} steps), Ts **{scen.Ts * 1e3:g} ms**",
              f"- delay m→s / s→m: **{scen.delay_ms:g} s / {scen.delay_sm:g} s** (h)"
-             + (f", the channel {scen.delay_ms - margin:g} s / {scen.delay_sm - margin:g} s by default"
-                if (margin := getattr(scen, "transport_margin", 0.0)) else ""),
+             + (", the channel {:g} s / {:g} s by default".format(*scen.channel_delays)
+                if getattr(scen, "transport_margin", 0.0) else ""),
              f"- controller **{scen.controller}**, placement {d.placement}, scaling {d.scaling}",
              f"- H_w = {d.Hw}, H_p = {d.Hp}, H_u = {d.Hu}, Q = {d.Q:g}, R = {d.R:g}"]
     for part in ("master", "slave", "env"):
