@@ -101,7 +101,7 @@ class OperatorRun(RoleRun):
         self.side = OperatorSide(scen.model, Ts, scen.supervisor)  # conceal, then fade the felt force, as teleop sim
         self.F = scen.force(np.arange(N) * Ts)
         self.tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed", "state",
-                                                   "felt_gain")}
+                                                   "felt_gain", "period_error_ms")}
         self.ticker = Ticker(start.epoch, Ts)
         self.logged_events = 0
         self.own_offset_until = -1  # after a clock step, trust only our own estimate for a while
@@ -126,6 +126,7 @@ class OperatorRun(RoleRun):
         self.ticker.done()
         tr["sm_delay"][n], tr["concealed"][n] = delay, float(out.concealed)
         tr["state"][n], tr["felt_gain"][n] = STATE_CODE[out.state], out.gain
+        tr["period_error_ms"][n] = self.ticker.stats.last_error * 1e3  # per tick, as the slave's
         self._report(n, out, delay)
         self.n_done = n + 1
         node.checkpoint(self.n_done, self.result, self.traces)  # a kill -9 loses at most the last second

@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -89,7 +90,7 @@ def faketime_prefix(rc: Path, no_cache: bool = False) -> list[str] | None:
         write_shift(rc, "+0")
     cache = ["FAKETIME_NO_CACHE=1"] if no_cache else ["FAKETIME_CACHE_DURATION=1"]
     return ["env", "-u", "FAKETIME", f"LD_PRELOAD={lib}", f"FAKETIME_TIMESTAMP_FILE={rc}", *cache,
-            "FAKETIME_DONT_FAKE_MONOTONIC=1"]
+            "FAKETIME_DONT_FAKE_MONOTONIC=1", "FAKETIME_FORCE_MONOTONIC_FIX=0"]
 
 
 def run_child(tmp_path: Path, shifts: list[tuple[float, str]], realtime: bool = True) -> dict:
@@ -187,3 +188,61 @@ def test_wall_clock_steps_do_not_disturb_the_loop_and_are_rebased(tmp_path: Path
     assert late.min() >= -1e-4, (late.min(), int(np.argmin(late)))
     assert late.max() < STEP / 5, late.max()
     assert all(dt < 1.0 for _, dt, _ in rebased), rebased
+
+
+GIL_CHILD = """
+import json, sys, threading, time
+from teleop.shared.runtime.rt import sleep
+sys.setswitchinterval(0.005)
+stop = False
+def hog():  # pure Python: holds the GIL until the interpreter is asked to drop it
+    while not stop:
+        sum(range(100000))
+threading.Thread(target=hog, daemon=True).start()
+late, t0 = [], time.monotonic() + 0.1
+for n in range(1, 61):
+    sleep(max(t0 + n * 0.05 - time.monotonic(), 0.0))
+    late.append(time.monotonic() - (t0 + n * 0.05))
+stop = True
+print(json.dumps(sorted(late)))
+"""
+
+
+def _gil_wake(prefix: list[str]) -> list[float]:
+    r = subprocess.run([*prefix, sys.executable, "-c", GIL_CHILD], capture_output=True, text=True, timeout=60,
+                       check=False)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _guide_faketime() -> list[str] | None:
+    """The words before `teleop` in deploy/README.md's clock-shift block (section 6), as a prefix."""
+    if _libfaketime() is None:
+        return None
+    text = (Path(__file__).resolve().parents[1] / "deploy" / "README.md").read_text()
+    block = re.search(r"<!-- runbook: host=operator step=clockshift run=bg -->\n```bash\n(.*?)```", text, re.DOTALL)
+    assert block, "deploy/README.md has no clockshift block"
+    words = block.group(1).replace("\\\n", " ").split()
+    return ["env", *words[:words.index("teleop")]]
+
+
+@pytest.mark.parametrize("recipe", ["timestamp-file", "the guide's"])
+def test_our_libfaketime_recipes_leave_the_gil_handover_alone(tmp_path: Path, recipe: str) -> None:
+    """A thread waking from a timed wait while another holds the GIL gets it when the switch interval
+    (5 ms) forces the holder to drop it: that bounds how late any of our loops can start. libfaketime
+    0.9.10's "monotonic fix" (on by default with glibc 2.36) gets the timeout of the GIL's timed wait on
+    its CLOCK_MONOTONIC condition variable wrong. Measured with this child: the waker asked for the GIL
+    after ~0.3-0.5 ms instead of 5 ms, and the operator's loop under the guide's recipe then started
+    10-60 ms late now and then (a master sample late at the slave in the runbook test, ~1 run in 6).
+    Every recipe we use (the guide's, tests/test_multihost.py's and faketime_prefix) turns the fix off
+    (FAKETIME_FORCE_MONOTONIC_FIX=0): the wake-ups must then look as they do without libfaketime."""
+    prefix = faketime_prefix(tmp_path / "faketime.rc") if recipe == "timestamp-file" else _guide_faketime()
+    if prefix is None:
+        pytest.skip("libfaketime is not installed (apt-get install faketime)")
+    assert "FAKETIME_FORCE_MONOTONIC_FIX=0" in prefix
+    bare, faked = _gil_wake([]), _gil_wake(prefix)
+    med_bare, med_faked = bare[len(bare) // 2], faked[len(faked) // 2]
+    print(f"\nwake-up behind a GIL holder, median / max: without libfaketime {med_bare * 1e3:.2f} / "
+          f"{bare[-1] * 1e3:.2f} ms, {recipe} {med_faked * 1e3:.2f} / {faked[-1] * 1e3:.2f} ms")
+    assert med_bare > 0.002, bare  # the hog does hold the GIL: the waker waits for the forced switch
+    assert 0.5 * med_bare < med_faked < 2.0 * med_bare, (med_bare, med_faked)

@@ -34,7 +34,8 @@ def _harness():
 @pytest.fixture(scope="module")
 def faketime() -> list[str]:
     """Debian's faketime, installed here if missing (we are root in CI); only CLOCK_REALTIME is
-    shifted: libfaketime's monotonic faking breaks Python's timed waits."""
+    shifted: libfaketime's monotonic faking breaks Python's timed waits. Its "monotonic fix" is off:
+    it breaks the GIL's timed wait (deploy/README.md section 6, test_clockstep)."""
     if shutil.which("faketime") is None and os.geteuid() == 0 and shutil.which("apt-get"):
         subprocess.run(["apt-get", "install", "-y", "-q", "faketime"], capture_output=True, check=False)
         if shutil.which("faketime") is None:
@@ -42,7 +43,7 @@ def faketime() -> list[str]:
             subprocess.run(["apt-get", "install", "-y", "-q", "faketime"], capture_output=True, check=False)
     if shutil.which("faketime") is None:
         pytest.skip("faketime is not installed (apt-get install faketime)")
-    return ["env", "FAKETIME_DONT_FAKE_MONOTONIC=1", "faketime", "-f", f"+{SHIFT}s"]
+    return ["env", "FAKETIME_DONT_FAKE_MONOTONIC=1", "FAKETIME_FORCE_MONOTONIC_FIX=0", "faketime", "-f", f"+{SHIFT}s"]
 
 
 @pytest.fixture

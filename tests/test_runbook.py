@@ -106,7 +106,7 @@ def test_the_guide_marks_every_step_the_runbook_runs() -> None:
     assert "<this repository>" not in text
     heads = re.findall(r"^## (\d+)\.", text, re.MULTILINE)
     assert heads == [str(i) for i in range(len(heads))], heads  # numbered once, in order
-    assert "FAKETIME_DONT_FAKE_MONOTONIC=1 faketime" in next(
+    assert "FAKETIME_DONT_FAKE_MONOTONIC=1 FAKETIME_FORCE_MONOTONIC_FIX=0 faketime" in next(
         "\n".join(b.commands) for b in blocks if b.step == "clockshift")
 
 
