@@ -25,7 +25,7 @@ from ..shared.runtime.node import (
     run_role,
     sample_publisher,
 )
-from ..shared.runtime.rt import prepare_loop
+from ..shared.runtime.rt import GcPauses, prepare_loop
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -174,6 +174,7 @@ def _run(node: Node) -> int:
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     epoch_local = _join(start, dirs)
     prepare_loop(scen.Ts)
+    gc_pauses = GcPauses(time.time).install()  # on the wall clock: its times are seconds after epoch_local
     steps = min(scen.steps, start.steps)
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
     # the end and the outage windows follow from the epoch, so a channel started after it (restarted,
@@ -193,7 +194,8 @@ def _run(node: Node) -> int:
         return {"role": "channel", "instance": args.instance, "joined_late_s": max(0.0, late_s),
                 "config": {k: c.to_dict() for k, c in cfg.items()}, "seed": args.seed,
                 "directions": {k: d.stats(per_k, defer) for k, d in dirs.items()}, "realtime": node.realtime,
-                "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)}
+                "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+                "gc": gc_pauses.summary(epoch_local)}
 
     while not node.stop.wait(0.25) and time.time() < end:
         for d in dirs.values():

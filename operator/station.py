@@ -157,7 +157,7 @@ class OperatorRun(RoleRun):
                 "force": node.scen.force.name, "realtime": getattr(node, "realtime", None),
                 "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
                 "status_unreadable": node.status_unreadable,
-                "cpu_s": self.cpu_s()}
+                "cpu_s": self.cpu_s(), "gc": self.gc_summary()}
 
     def finish(self) -> int:
         node, n_done, st = self.node, self.n_done, self.rx.buf

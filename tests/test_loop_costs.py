@@ -22,7 +22,7 @@ from teleop.shared.core.impairments import Impairment, ImpairmentConfig
 from teleop.shared.core.metrics import summary_stats
 from teleop.shared.core.playout import RECENT_KEY, Stats, resolve_quantiles
 from teleop.shared.core.protocol import DecodeError, MasterSample, decode, encode
-from teleop.shared.runtime.rt import PeriodStats, prepare_loop
+from teleop.shared.runtime.rt import GcPauses, PeriodStats, prepare_loop
 from teleop.shared.runtime.telemetry import TelemetryBuffer, unpack
 
 
@@ -158,6 +158,49 @@ def test_prepare_loop_freezes_the_heap_and_scales_the_switch_interval() -> None:
     finally:
         gc.unfreeze()
         sys.setswitchinterval(before)
+
+
+def test_gc_pauses_counts_times_and_keeps_the_long_ones() -> None:
+    """GcPauses on a scripted clock: per-generation count / total / max, the pauses of >= 1 ms kept
+    (the latest KEEP) with their end time after the epoch; then installed for real, a forced full
+    collection of a heap of cycles is seen as one generation-2 pause of the length measured around it."""
+    t = [100.0]
+    p = GcPauses(clock=lambda: t[0])
+    for g, dur, collected in ((0, 0.0002, 5), (1, 0.0015, 40), (0, 0.0001, 0), (2, 0.004, 900)):
+        p("start", {"generation": g})
+        t[0] += dur
+        p("stop", {"generation": g, "collected": collected})
+        t[0] += 0.01
+    s = p.summary(epoch=100.0)
+    assert s["collections"] == [2, 1, 1]
+    assert s["total_ms"] == pytest.approx([0.3, 1.5, 4.0]) and s["max_ms"] == pytest.approx([0.2, 1.5, 4.0])
+    assert [(e["generation"], e["ms"], e["collected"]) for e in s["long"]] == [(1, 1.5, 40), (2, 4.0, 900)]
+    assert s["long"][0]["t_s"] == pytest.approx(0.0102 + 0.0015) and s["t_from"] == "epoch"
+    for _ in range(GcPauses.KEEP + 5):
+        p("start", {"generation": 0})
+        t[0] += 0.002
+        p("stop", {"generation": 0, "collected": 0})
+    assert len(p.summary()["long"]) == GcPauses.KEEP and p.n[0] == 2 + GcPauses.KEEP + 5
+
+    real = GcPauses().install()
+    try:
+        assert gc.callbacks.count(real) == 1 and real.install() is real and gc.callbacks.count(real) == 1
+        junk = []
+        for _ in range(200_000):
+            a: list = []
+            a.append(a)  # a cycle: only the collector frees it
+            junk.append(a)
+        del junk, a
+        n2 = real.n[2]  # allocating them may have run collections of its own
+        t0 = time.monotonic()
+        gc.collect()
+        outer = time.monotonic() - t0
+    finally:
+        real.remove()
+    assert real not in gc.callbacks
+    assert real.n[2] == n2 + 1, real.n
+    end, g, dt, collected = real.long[-1]
+    assert g == 2 and 0.001 <= dt <= outer and t0 < end <= t0 + outer, (real.long[-1], t0, outer)
 
 
 def test_ring_tail_is_the_most_recent_values_in_order() -> None:

@@ -145,3 +145,8 @@ def test_short_distributed_lan_1khz_run(tmp_path):
         assert s["loops"][role]["ticks"] == 3000
         if os.geteuid() == 0:  # SCHED_FIFO granted
             assert s["loops"][role]["period_error_ms"]["p99"] < 10.0, s["loops"][role]
+    for role in ("operator", "slave", "channel"):  # the collector's pauses were recorded during the loop
+        g = s["gc"][role]
+        assert len(g["collections"]) == 3 and all(n >= 0 for n in g["collections"]), (role, g)
+        assert all(t >= m >= 0 for t, m in zip(g["total_ms"], g["max_ms"])), (role, g)
+        assert len(g["long"]) <= sum(g["collections"]) and g["t_from"] == "epoch", (role, g)

@@ -228,6 +228,8 @@ def _process_reports(P: _Parts, self_cpu_label: str) -> dict:
                   "channel": P.ch["cpu_s"] if P.ch else None,
                   self_cpu_label: _self_cpu()},  # `teleop run`'s own process, or `teleop summarize`'s
         "checkpoints": {r: _get(doc, "checkpoints") for r, doc in (("operator", op), ("slave", sl))},
+        # the cyclic collector's pauses in each process during the run (rt.GcPauses; None: not recorded)
+        "gc": {"operator": _get(op, "gc"), "slave": _get(sl, "gc"), "channel": _get(chs[0], "gc") if chs else None},
         # what --realtime got in each process ({"requested": False} without it; None: not recorded)
         "realtime": {"operator": _get(op, "realtime"), "slave": _get(sl, "realtime"),
                      "channel": _get(chs[0], "realtime") if chs else None, "router": _get(orch, "realtime")},
@@ -481,6 +483,10 @@ def print_table(s: dict) -> None:
               f"missed {ls['missed_deadlines']}")
     cpu = s["cpu_s"]
     print("  cpu s: " + ", ".join(f"{k} {v:.2f}" for k, v in cpu.items() if v is not None))
+    gcs = {k: v for k, v in (s.get("gc") or {}).items() if v}
+    if gcs:
+        print("  gc pauses: " + ", ".join(f"{k} max {max(v['max_ms']):.2f} ms, {len(v['long'])} of "
+                                          f">= {v['long_ms']:g} ms" for k, v in gcs.items()))
     events = s.get("events") or []
     if events:
         kinds: dict[str, int] = {}

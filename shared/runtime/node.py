@@ -45,6 +45,7 @@ from .frontdoor import seconds
 from .liveness import Liveness
 from .results import ResultsServer, open_run_folder, run_id
 from .rt import (
+    GcPauses,
     WallWatch,
     add_rt_args,
     lower_this_thread,
@@ -675,6 +676,7 @@ class RoleRun:
         self.n_done = 0
         self.tr: dict[str, np.ndarray] = {}
         self._cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+        self.gc_pauses = GcPauses()
 
     def run(self, start: Start | None) -> int:
         """Steps 0 .. N-1 (a stop signal or the leader's stop ends them early), then finish(). 4 when
@@ -686,6 +688,7 @@ class RoleRun:
         self.node.loop_gate = self.ticker.gate  # checkpoints are written in the loop's idle time
         prepare_loop(self.Ts)
         self._cpu0 = resource.getrusage(resource.RUSAGE_SELF)  # the run's own CPU, not the design's
+        self.gc_pauses.install()
         try:
             for n in range(self.N):
                 if self.node.stop.is_set():
@@ -693,7 +696,15 @@ class RoleRun:
                 self.tick(n)
         finally:
             self.node.loop_gate = None  # a checkpoint still being written need not wait for ticks
-        return self.finish()
+        try:
+            return self.finish()
+        finally:
+            self.gc_pauses.remove()
+
+    def gc_summary(self) -> dict:
+        """The collector's pauses during the loop, their times in seconds after tick 0 (GcPauses)."""
+        ticker = getattr(self, "ticker", None)
+        return self.gc_pauses.summary(ticker.epoch if ticker is not None else None)
 
     def begin(self, start: Start) -> None:
         raise NotImplementedError

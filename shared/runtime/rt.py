@@ -132,6 +132,56 @@ def prepare_loop(Ts: float) -> float:
     return interval
 
 
+class GcPauses:
+    """The cyclic collector's pauses in this process (a `gc.callbacks` entry): per generation the
+    count, total and max (ms), and the latest `KEEP` pauses of `LONG_S` or more with their monotonic
+    time, so that a stall of a loop can be told apart from a collection (or pinned on one).
+    Collections run in whichever thread allocates, with the GIL held: every thread waits for them."""
+
+    LONG_S = 0.001
+    KEEP = 32
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._t0 = math.nan
+        self.n = [0, 0, 0]
+        self.total_s = [0.0, 0.0, 0.0]
+        self.max_s = [0.0, 0.0, 0.0]
+        self.long: list[tuple[float, int, float, int]] = []  # (monotonic end, generation, s, collected)
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        now = self.clock()
+        if phase == "start":
+            self._t0 = now
+            return
+        dt, g = now - self._t0, info["generation"]
+        if math.isnan(dt):
+            return  # installed between a collection's start and stop
+        self.n[g] += 1
+        self.total_s[g] += dt
+        self.max_s[g] = max(self.max_s[g], dt)
+        if dt >= self.LONG_S:
+            self.long = [*self.long[-(self.KEEP - 1):], (now, g, dt, info.get("collected", 0))]
+
+    def install(self) -> GcPauses:
+        if self not in gc.callbacks:
+            gc.callbacks.append(self)
+        return self
+
+    def remove(self) -> None:
+        if self in gc.callbacks:
+            gc.callbacks.remove(self)
+
+    def summary(self, epoch: float | None = None) -> dict[str, Any]:
+        """`long` times are seconds after `epoch` (the loop's tick 0 on the same clock), if given."""
+        t0 = 0.0 if epoch is None else epoch
+        return {"collections": list(self.n), "total_ms": [round(t * 1e3, 3) for t in self.total_s],
+                "max_ms": [round(t * 1e3, 3) for t in self.max_s], "long_ms": self.LONG_S * 1e3,
+                "long": [{"t_s": round(t - t0, 4), "generation": g, "ms": round(dt * 1e3, 3), "collected": c}
+                         for t, g, dt, c in self.long],
+                "t_from": "epoch" if epoch is not None else "monotonic"}
+
+
 def sleep(seconds: float) -> None:
     """time.sleep through a timed wait: libfaketime 0.9.10 breaks Python's clock_nanosleep when it
     fakes only CLOCK_REALTIME (FAKETIME_DONT_FAKE_MONOTONIC=1, the mode our skewed-clock tests use).
