@@ -150,3 +150,5 @@ def test_short_distributed_lan_1khz_run(tmp_path):
         assert len(g["collections"]) == 3 and all(n >= 0 for n in g["collections"]), (role, g)
         assert all(t >= m >= 0 for t, m in zip(g["total_ms"], g["max_ms"])), (role, g)
         assert len(g["long"]) <= sum(g["collections"]) and g["t_from"] == "epoch", (role, g)
+    st = s["machine_stalls"]  # metrics.coincident_stalls of the two loops' per-tick period errors
+    assert st is not None and st["n"] >= len(st["events"]) and st["threshold_ms"] == 5.0, st

@@ -326,3 +326,29 @@ def test_pin_auto_plans_a_core_each_for_operator_and_slave_at_1_khz():
     assert plan_cpus("auto", False, 0.001, {0, 1}) == {}  # only with --realtime
     assert plan_cpus("auto", True, 0.001, {0}) == {}      # one CPU: nothing to share out
     assert plan_cpus("none", True, 0.001, {0, 1, 2}) == {}
+
+
+def test_coincident_stalls_are_the_ticks_both_loops_started_late_together() -> None:
+    """metrics.coincident_stalls: a stall of one loop alone is not the machine's; one of both is, and
+    the catch-up ticks after it (lateness falling by one period a tick) belong to the same event."""
+    import numpy as np
+    from teleop.shared.core.metrics import coincident_stalls
+
+    Ts = 0.001
+    a, b = np.full(1000, 0.05), np.full(1000, 0.05)
+    a[100:110] = 9.0  # the operator alone: its own business
+    b[300] = 40.0  # the slave alone
+    ramp = np.array([21.0, 20.0, 19.0, 18.0, 4.0])  # both stopped ~21 ms, then catching up
+    a[500:505], b[500:505] = ramp, ramp + 1.0
+    a[800], b[800] = 6.0, 5.0  # exactly at the threshold for the later one
+    a[900], b[900] = np.nan, 30.0  # a tick one loop did not record
+    s = coincident_stalls(a, b, Ts)
+    assert s["n"] == 2 and s["threshold_ms"] == 5.0
+    assert s["events"] == [{"tick": 500, "t_s": 0.5, "ticks": 4, "ms": 21.0},
+                           {"tick": 800, "t_s": 0.8, "ticks": 1, "ms": 5.0}]
+    assert s["max_ms"] == 21.0
+    assert coincident_stalls(a, b, Ts, threshold_ms=25.0)["n"] == 0
+    assert coincident_stalls(a, b[:600], Ts)["n"] == 1  # the shorter trace bounds the comparison
+    assert len(coincident_stalls(np.full(100, 9.0) * (np.arange(100) % 2), np.full(100, 9.0), Ts, keep=3)["events"]) == 3
+    empty = coincident_stalls(np.array([]), np.array([]), Ts)
+    assert empty["n"] == 0 and empty["events"] == [] and empty["max_ms"] is None

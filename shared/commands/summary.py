@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.force_predict import floor_metrics
-from ..core.metrics import tracking_metrics
+from ..core.metrics import coincident_stalls, tracking_metrics
 from ..core.scenario import Scenario
 from ..core.sim import simulate
 
@@ -193,7 +193,7 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
         "max_abs_diff_vs_sim_same_faults_m": same_faults,
         "first_step_diff_over_1e-6": (int(np.argmax(diff > 1e-6)) if diff is not None and np.any(diff > 1e-6)
                                       else None),
-        **_process_reports(P, self_cpu_label),
+        **_process_reports(P, self_cpu_label, scen.Ts),
         "wall_s": wall_s,
         **_sealing(op, sl),  # a summary of processes started by hand: what they said
         **(run_info or {}),  # teleop run: session_name, router_endpoint, sealed, key_id (attachable)
@@ -209,7 +209,7 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     return summary
 
 
-def _process_reports(P: _Parts, self_cpu_label: str) -> dict:
+def _process_reports(P: _Parts, self_cpu_label: str, Ts: float) -> dict:
     """The summary's keys that gather what each process reported: command peaks, supervisor, events,
     concealment, loop timing, clocks, CPU, checkpoints, real-time."""
     op, sl, chs, orch = P.op, P.sl, P.chs, P.orch
@@ -223,6 +223,7 @@ def _process_reports(P: _Parts, self_cpu_label: str) -> dict:
         "events": merge_events([op, sl, *chs, orch]),
         "concealed": {"master_at_slave": _get(sl, "concealed"), "slave_at_operator": _get(op, "concealed")},
         "loops": {"operator": _get(op, "timing"), "slave": _get(sl, "timing")},
+        "machine_stalls": _machine_stalls(P, Ts),
         "clock": {"slave_to_operator": _get(sl, "clock"), "operator_to_slave": _get(op, "clock")},
         "cpu_s": {"operator": _get(op, "cpu_s"), "slave": _get(sl, "cpu_s"),
                   "channel": P.ch["cpu_s"] if P.ch else None,
@@ -234,6 +235,13 @@ def _process_reports(P: _Parts, self_cpu_label: str) -> dict:
         "realtime": {"operator": _get(op, "realtime"), "slave": _get(sl, "realtime"),
                      "channel": _get(chs[0], "realtime") if chs else None, "router": _get(orch, "realtime")},
     }
+
+
+def _machine_stalls(P: _Parts, Ts: float) -> dict | None:
+    """metrics.coincident_stalls of the two loops' per-tick period errors; None without both traces."""
+    if P.top is None or P.tsl is None or "period_error_ms" not in P.top or "period_error_ms" not in P.tsl:
+        return None
+    return coincident_stalls(P.top["period_error_ms"], P.tsl["period_error_ms"], Ts)
 
 
 def _figure(out: Path, scen: Scenario, P: _Parts, d_ms: int, partial: bool) -> None:
@@ -481,6 +489,11 @@ def print_table(s: dict) -> None:
         print(f"  loops: operator period error p99 {lo['period_error_ms']['p99']:.2f} ms, "
               f"missed {lo['missed_deadlines']}; slave p99 {ls['period_error_ms']['p99']:.2f} ms, "
               f"missed {ls['missed_deadlines']}")
+    ms_ = s.get("machine_stalls")
+    if ms_ and ms_["n"]:
+        print(f"  machine stalls (both loops >= {ms_['threshold_ms']:g} ms late at once): {ms_['n']}, at "
+              + ", ".join(f"{e['t_s']:.2f} s ({e['ms']:.1f} ms)" for e in ms_["events"][:6])
+              + (" ..." if ms_["n"] > 6 else ""))
     cpu = s["cpu_s"]
     print("  cpu s: " + ", ".join(f"{k} {v:.2f}" for k, v in cpu.items() if v is not None))
     gcs = {k: v for k, v in (s.get("gc") or {}).items() if v}

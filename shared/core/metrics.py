@@ -67,3 +67,27 @@ def poles_summary(poles: np.ndarray) -> dict:
     mags = np.sort(np.abs(poles))[::-1]
     return {"stable": bool(mags[0] < 1.0), "spectral_radius": float(mags[0]),
             "closed_loop_poles_abs": [round(float(m), 6) for m in mags]}
+
+
+STALL_MS = 5.0  # both loops this late at the same tick: the machine stopped them (docs/one-khz.md)
+
+
+def coincident_stalls(err_a_ms: np.ndarray, err_b_ms: np.ndarray, Ts: float, threshold_ms: float = STALL_MS,
+                      keep: int = 32) -> dict[str, Any]:
+    """Ticks at which two loops (the operator's and the slave's period error per tick, ms; both tick
+    at epoch + n Ts) both started `threshold_ms` or more late. Two loops pinned to different CPUs at
+    the top priority are stopped together only by the machine (the vCPUs not running), never by
+    each other. One event per run of consecutive such ticks (a stopped ticker catches up tick by
+    tick): its first tick, time, length in ticks and the lateness both shared (the smaller of the
+    two, at its worst). The first `keep` events are listed; `n` counts them all."""
+    n = min(len(err_a_ms), len(err_b_ms))
+    a = np.nan_to_num(np.asarray(err_a_ms[:n], dtype=float), nan=0.0)
+    b = np.nan_to_num(np.asarray(err_b_ms[:n], dtype=float), nan=0.0)
+    both = np.minimum(a, b)
+    hit = both >= threshold_ms
+    starts = np.flatnonzero(hit & ~np.r_[False, hit[:-1]])
+    ends = np.flatnonzero(hit & ~np.r_[hit[1:], False]) + 1
+    events = [{"tick": int(s), "t_s": round(float(s * Ts), 4), "ticks": int(e - s),
+               "ms": round(float(both[s:e].max()), 3)} for s, e in zip(starts[:keep], ends[:keep])]
+    return {"threshold_ms": threshold_ms, "n": int(starts.size), "events": events,
+            "max_ms": round(float(both.max()), 3) if n else None}
