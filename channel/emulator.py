@@ -174,7 +174,7 @@ def _run(node: Node) -> int:
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     epoch_local = _join(start, dirs)
     prepare_loop(scen.Ts)
-    gc_pauses = GcPauses(time.time).install()  # on the wall clock: its times are seconds after epoch_local
+    gc_pauses = GcPauses(stamp=time.time).install()  # timed on the monotonic clock, stamped after epoch_local
     steps = min(scen.steps, start.steps)
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
     # the end and the outage windows follow from the epoch, so a channel started after it (restarted,

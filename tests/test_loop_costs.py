@@ -181,6 +181,13 @@ def test_gc_pauses_counts_times_and_keeps_the_long_ones() -> None:
         t[0] += 0.002
         p("stop", {"generation": 0, "collected": 0})
     assert len(p.summary()["long"]) == GcPauses.KEEP and p.n[0] == 2 + GcPauses.KEEP + 5
+    wall = [5000.0]  # timed on one clock, stamped with another (the channel: wall-clock epoch)
+    q = GcPauses(clock=lambda: t[0], stamp=lambda: wall[0])
+    q("start", {"generation": 1})
+    t[0] += 0.003
+    wall[0] -= 3600.0  # a wall-clock step during the collection changes the stamp, not the pause
+    q("stop", {"generation": 1, "collected": 7})
+    assert q.summary(epoch=1000.0)["long"] == [{"t_s": 400.0, "generation": 1, "ms": 3.0, "collected": 7}]
 
     real = GcPauses().install()
     try:

@@ -141,13 +141,18 @@ class GcPauses:
     LONG_S = 0.001
     KEEP = 32
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic,
+                 stamp: Callable[[], float] | None = None) -> None:
+        """clock times the pauses (monotonic: a wall-clock step cannot fake one); stamp (default:
+        clock) gives the time recorded with a long pause, e.g. time.time for a process whose epoch
+        is a wall-clock instant."""
         self.clock = clock
+        self.stamp = clock if stamp is None else stamp
         self._t0 = math.nan
         self.n = [0, 0, 0]
         self.total_s = [0.0, 0.0, 0.0]
         self.max_s = [0.0, 0.0, 0.0]
-        self.long: list[tuple[float, int, float, int]] = []  # (monotonic end, generation, s, collected)
+        self.long: list[tuple[float, int, float, int]] = []  # (stamp at the end, generation, s, collected)
 
     def __call__(self, phase: str, info: dict[str, int]) -> None:
         now = self.clock()
@@ -161,7 +166,8 @@ class GcPauses:
         self.total_s[g] += dt
         self.max_s[g] = max(self.max_s[g], dt)
         if dt >= self.LONG_S:
-            self.long = [*self.long[-(self.KEEP - 1):], (now, g, dt, info.get("collected", 0))]
+            at = now if self.stamp is self.clock else self.stamp()
+            self.long = [*self.long[-(self.KEEP - 1):], (at, g, dt, info.get("collected", 0))]
 
     def install(self) -> GcPauses:
         if self not in gc.callbacks:
