@@ -10,7 +10,6 @@ from __future__ import annotations
 import glob
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -195,7 +194,7 @@ import json, sys, threading, time
 from teleop.shared.runtime.rt import sleep
 sys.setswitchinterval(0.005)
 stop = False
-def hog():  # pure Python: holds the GIL until the interpreter is asked to drop it
+def hog():  # each sum() is ~1.5 ms in C with the GIL held; between calls it drops the GIL when asked
     while not stop:
         sum(range(100000))
 threading.Thread(target=hog, daemon=True).start()
@@ -219,10 +218,10 @@ def _guide_faketime() -> list[str] | None:
     """The words before `teleop` in deploy/README.md's clock-shift block (section 6), as a prefix."""
     if _libfaketime() is None:
         return None
-    text = (Path(__file__).resolve().parents[1] / "deploy" / "README.md").read_text()
-    block = re.search(r"<!-- runbook: host=operator step=clockshift run=bg -->\n```bash\n(.*?)```", text, re.DOTALL)
-    assert block, "deploy/README.md has no clockshift block"
-    words = block.group(1).replace("\\\n", " ").split()
+    from test_runbook import guide_blocks  # the runbook test's reading of the guide
+
+    (cmd,) = next(b.commands for b in guide_blocks() if b.step == "clockshift")
+    words = cmd.split()
     return ["env", *words[:words.index("teleop")]]
 
 
@@ -231,9 +230,10 @@ def test_our_libfaketime_recipes_leave_the_gil_handover_alone(tmp_path: Path, re
     """A thread waking from a timed wait while another holds the GIL gets it when the switch interval
     (5 ms) forces the holder to drop it: that bounds how late any of our loops can start. libfaketime
     0.9.10's "monotonic fix" (on by default with glibc 2.36) gets the timeout of the GIL's timed wait on
-    its CLOCK_MONOTONIC condition variable wrong. Measured with this child: the waker asked for the GIL
-    after ~0.3-0.5 ms instead of 5 ms, and the operator's loop under the guide's recipe then started
-    10-60 ms late now and then (a master sample late at the slave in the runbook test, ~1 run in 6).
+    its CLOCK_MONOTONIC condition variable wrong. Measured with this child: the median wake-up was
+    14.9 ms with the fix on against 6.8 ms without libfaketime (0.3-0.5 ms against 5.2 ms behind a
+    pure-Python holder), and under the guide's recipe the operator's loop started 8-37 ms late in the
+    runbook test (a master sample late at the slave, ~1 run in 6).
     Every recipe we use (the guide's, tests/test_multihost.py's and faketime_prefix) turns the fix off
     (FAKETIME_FORCE_MONOTONIC_FIX=0): the wake-ups must then look as they do without libfaketime."""
     prefix = faketime_prefix(tmp_path / "faketime.rc") if recipe == "timestamp-file" else _guide_faketime()

@@ -134,8 +134,8 @@ def prepare_loop(Ts: float) -> float:
 
 class GcPauses:
     """The cyclic collector's pauses in this process (a `gc.callbacks` entry): per generation the
-    count, total and max (ms), and the latest `KEEP` pauses of `LONG_S` or more with their monotonic
-    time, so that a stall of a loop can be told apart from a collection (or pinned on one).
+    count, total and max (ms), and the latest `KEEP` pauses of `LONG_S` or more with the time they
+    ended (`stamp`), so that a stall of a loop can be told apart from a collection (or pinned on one).
     Collections run in whichever thread allocates, with the GIL held: every thread waits for them."""
 
     LONG_S = 0.001
