@@ -47,3 +47,41 @@ def test_a_child_that_already_ended_keeps_its_exit_code():
     p = subprocess.Popen([sys.executable, "-c", "raise SystemExit(7)"])
     p.wait()
     assert stop_process(p, 0.5) == 7
+
+
+SIGNAL_CHILD = """
+import sys, threading
+from teleop.shared.runtime.procs import stop_on_signals
+stop, seen = threading.Event(), []
+if sys.argv[1] == "lambda":  # the monitor's old way: a Python handler that sets the Event itself
+    import signal
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, lambda *_: stop.set())
+else:
+    stop_on_signals(lambda names: (seen.extend(names), stop.set()))
+print("ready", flush=True)
+while not stop.wait(0.001):  # the main thread lives inside the Event, as the monitor's does
+    pass
+print("stopped", seen[:1], flush=True)
+"""
+
+
+def test_stop_on_signals_survives_a_burst_of_signals():
+    """A burst of SIGTERMs (PR_SET_PDEATHSIG sends one per exiting thread of a dead parent) stops a
+    process whose main thread waits on the stop Event: stop_on_signals sets it from its own thread.
+    Measured with this child and burst: a handler that sets the Event itself (`teleop monitor` until
+    now: how CI's test_children_die_with_a_killed_orchestrator hung it) hung in 1 run of 6."""
+    for _ in range(5):
+        p = subprocess.Popen([sys.executable, "-c", SIGNAL_CHILD, "wakeup"], stdout=subprocess.PIPE, text=True)
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        for _ in range(200):
+            try:
+                p.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                break
+        try:
+            out, _ = p.communicate(timeout=5)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert p.returncode == 0 and "stopped ['SIGTERM']" in out, (p.returncode, out)

@@ -11,7 +11,6 @@ import json
 import os
 import resource
 import secrets
-import signal
 import sys
 import threading
 import time
@@ -43,6 +42,7 @@ from ..core.samples import MasterState, SlaveState
 from ..core.scenario import Scenario, load
 from .frontdoor import seconds
 from .liveness import Liveness
+from .procs import stop_on_signals
 from .results import ResultsServer, open_run_folder, run_id
 from .rt import (
     GcPauses,
@@ -223,26 +223,15 @@ class Node:
         """SIGINT, SIGTERM and SIGHUP (orchestrator gone, terminal closed) stop the loop; the role then
         writes its results as on a normal end.
 
-        The stop is set from a thread of its own, woken through the signal wakeup fd: a Python
-        handler that set the Event could deadlock on the Event's lock when it interrupts the main
-        thread inside that Event (its own wait(), or a first handler: PR_SET_PDEATHSIG sends one
-        SIGTERM per exiting thread of the dead orchestrator). The Python handler does nothing."""
-        r, w = os.pipe()
-        os.set_blocking(w, False)
-        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(sig, _ignore_signal)
+        The stop is set from a thread of its own (procs.stop_on_signals: a Python handler that set the
+        Event could deadlock on the Event's lock)."""
+        def on_stop(names: list[str]) -> None:
+            self.signalled.set()
+            if not self.stop.is_set():
+                self.stop.set()
+                self.event("signal", f"stopped by {names[0]}")
 
-        def watch() -> None:
-            while data := os.read(r, 64):
-                names = [signal.Signals(b).name for b in data if b in _STOP_SIGNALS]
-                if names:
-                    self.signalled.set()
-                if names and not self.stop.is_set():
-                    self.stop.set()
-                    self.event("signal", f"stopped by {names[0]}")
-
-        threading.Thread(target=watch, name="signals", daemon=True).start()
+        stop_on_signals(on_stop)
 
     def _on_ctl(self, sample: Any) -> None:
         # a bad control message is counted and ignored, never fatal (docs/protocol.md, "Control")
@@ -797,13 +786,6 @@ def _sample_auth(role: str, args: argparse.Namespace) -> SampleAuth | None:
         raise ValueError("no sample key: pass --sample-key FILE (make one with `teleop keygen FILE`, the same "
                          "file on the operator and the slave), or --insecure to run unsealed")
     return auth if role in TX_DIRECTION else None
-
-
-_STOP_SIGNALS = {int(signal.SIGINT), int(signal.SIGTERM), int(signal.SIGHUP)}
-
-
-def _ignore_signal(_signum: int, _frame: Any) -> None:
-    """The Python-level handler of the stop signals (Node.install_signals): the wakeup fd does the work."""
 
 
 def _tmp_for(path: Path) -> Path:

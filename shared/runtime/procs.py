@@ -44,3 +44,35 @@ def die_with_parent() -> Callable[[], None] | None:
             os.kill(os.getpid(), term)
 
     return preexec
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def stop_on_signals(on_stop: Callable[[list[str]], None], signals: tuple[int, ...] = STOP_SIGNALS) -> None:
+    """Call on_stop(names) from a thread of its own whenever one of `signals` arrives (main thread only).
+
+    The signals are read from the wakeup fd and the Python-level handler does nothing: a handler that
+    set a threading.Event itself could deadlock on the Event's lock when it interrupts the main thread
+    inside that Event (its own wait(), or a first handler: PR_SET_PDEATHSIG sends one SIGTERM per
+    exiting thread of a dead parent). Seen in `teleop monitor`, whose lambda handler hung it that way."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    wanted = {int(s) for s in signals}
+    for sig in signals:
+        signal.signal(sig, _ignore_signal)
+
+    def watch() -> None:
+        while data := os.read(r, 64):
+            names = [signal.Signals(b).name for b in data if b in wanted]
+            if names:
+                on_stop(names)
+
+    import threading  # only here: the rest of this module has no threads
+
+    threading.Thread(target=watch, name="signals", daemon=True).start()
+
+
+def _ignore_signal(_signum: int, _frame: object) -> None:
+    """The Python-level handler of the stop signals (stop_on_signals): the wakeup fd does the work."""

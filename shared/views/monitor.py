@@ -23,7 +23,6 @@ import argparse
 import contextlib
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ import numpy as np
 
 from ..core.protocol import Decoder, Keys, MasterSample, SlaveSample
 from ..runtime.frontdoor import seconds
+from ..runtime.procs import stop_on_signals
 from ..runtime.session import SessionError, SessionOptions, open_session
 from ..runtime.telemetry import FIELDS, TelemetryError, telemetry_key, unpack
 from .monitor_core import SceneScale, TrackingMatcher, metrics_markdown, scenario_markdown, scene_items
@@ -333,8 +333,7 @@ def run(args: argparse.Namespace) -> int:
         rec.disconnect()
         return 3
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(lambda _names: stop.set())  # not a handler that sets it: that hung on the Event's lock
     inbox = _Inbox()
     subs = _subscribe(session, keys, roles, inbox, args.direct, reads_samples(scen.Ts))
     mon = Monitor(rec, scen, roles, window)
