@@ -13,7 +13,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from ..shared.core.impairments import Impairment, ImpairmentConfig, load_channel_config
+from ..shared.core.auth import AuthError
+from ..shared.core.impairments import Impairment, ImpairmentConfig, NetSetting, load_channel_config
 from ..shared.core.playout import MAX_FUTURE_S, FirstByK, Stats
 from ..shared.core.protocol import Decoder
 from ..shared.runtime.node import (
@@ -65,6 +66,7 @@ class Direction(SubscribedWorker):
         self.cap = max(self.CAP_MIN, 8 * math.ceil((cfg.delay_s + cfg.duplicate.extra_delay_s + 1.0) / self.Ts))
         self.refused: dict[str, int] = {"future_t_send": 0, "pending_full": 0}
         self.pending_max = 0
+        self.max_k = 0  # the highest step received: a live change must name a later one
         self.applied_by_k = FirstByK(self.RECENT)  # the delay of the first forward of each k, recent
         self._n = 0
         self.errors: list[float] = []  # forward time - scheduled time, recent
@@ -88,7 +90,8 @@ class Direction(SubscribedWorker):
             if len(self.heap) >= self.cap:
                 self.refused["pending_full"] += 1
                 return
-            times = self.imp.process(msg.seq, msg.t_send, t_arr, self.imp.t0 + (msg.k - 1) * self.Ts)
+            self.max_k = max(self.max_k, msg.k)
+            times = self.imp.process(msg.seq, msg.t_send, t_arr, self.imp.t0 + (msg.k - 1) * self.Ts, k=msg.k)
             if not times:
                 self.dropped_k.append(msg.k)
             elif len(times) > 1:
@@ -158,6 +161,54 @@ class Direction(SubscribedWorker):
         self.tracker.close()
 
 
+class NetControl:
+    """The console's live network changes (a "net" control message, docs/console.md): accepted only
+    from the role the run's start names (`netctl`), for this run's nonce, with an increasing seq, for a
+    step this direction has not reached yet; sealed runs need the channel to hold the key ring. An
+    accepted change is scheduled in the direction's Impairment from step k on (so the offline replay
+    applies it at the same sample), recorded in the result's "changes" and as an event."""
+
+    def __init__(self, node: Node, dirs: dict[str, Direction], cfg: dict[str, ImpairmentConfig]):
+        self.node, self.dirs = node, dirs
+        self.current = dict(cfg)
+        self.last_seq = -1
+        self.changes: list[dict] = []
+
+    def on_msg(self, raw: bytes, msg: dict) -> str | None:
+        node, st = self.node, self.node.run_start
+        if st is None or msg.get("nonce", b"") != st.nonce:
+            return "not_this_run"
+        if st.netctl is None or msg.get("from") != st.netctl:
+            return "net_not_allowed"
+        if st.sealed:
+            if node.key_ring is None:
+                return "unverifiable"
+            try:
+                node.key_ring.bind(node.keys.name, st.nonce, "netctl").open(raw)
+            except AuthError as e:
+                return e.reason
+        seq, k, name = msg.get("seq"), msg.get("k"), msg.get("dir")
+        if type(seq) is not int or type(k) is not int or name not in self.dirs:
+            return "bad_net"
+        if seq <= self.last_seq:
+            return "replayed"
+        d = self.dirs[name]
+        try:
+            new = NetSetting.from_msg(msg).apply(self.current[name])
+        except ValueError:
+            return "bad_net"
+        with d.cv:
+            if k <= d.max_k:
+                return "past_step"
+            d.imp.schedule(k, new)
+        self.last_seq, self.current[name] = seq, new
+        said = NetSetting.of(new)
+        self.changes.append({"dir": name, "k": k, "setting": said.to_dict(), "config": new.to_dict()})
+        node.event("net_change", f"{name}: delay {said.delay_s:g} s, jitter +/-{said.jitter_s:g} s, loss "
+                                 f"{said.loss:g} from step {k} (asked by the {st.netctl})", n=k)
+        return None
+
+
 def run(args: argparse.Namespace) -> int:
     return run_role("channel", args, _run)
 
@@ -167,6 +218,8 @@ def _run(node: Node) -> int:
     cfg = load_channel_config(args.channel_config, *scen.channel_delays)
     node.install_signals()
     dirs = _directions(node, cfg)
+    net = NetControl(node, dirs, cfg)
+    node.on_net_ctl = net.on_msg
     start = node.wait_start()
     if start is None:
         print("teleop channel: no start message (is the leader running?)", file=sys.stderr)
@@ -192,7 +245,7 @@ def _run(node: Node) -> int:
     def result(per_k: bool = True, defer: bool = False) -> dict:
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         return {"role": "channel", "instance": args.instance, "joined_late_s": max(0.0, late_s),
-                "config": {k: c.to_dict() for k, c in cfg.items()}, "seed": args.seed,
+                "config": {k: c.to_dict() for k, c in cfg.items()}, "seed": args.seed, "changes": list(net.changes),
                 "directions": {k: d.stats(per_k, defer) for k, d in dirs.items()}, "realtime": node.realtime,
                 "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
                 "gc": gc_pauses.summary(epoch_local)}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -16,6 +17,7 @@ from ..shared.core.sim import MasterStation, controller_spec, make_operator_side
 from ..shared.core.supervisor import HOLD, STATE_CODE, OperatorTick
 from ..shared.runtime.node import ClockTracker, Node, RoleRun, Start, add_common_args, run_role, take_due
 from ..shared.runtime.rt import Ticker
+from .console import StationConsole
 
 
 class PeerEstimate:
@@ -56,8 +58,22 @@ def best_offset(tracker: ClockTracker, peer: PeerEstimate) -> float:
     return -own["offset"]
 
 
+def _open_console(op: OperatorRun) -> StationConsole:
+    return StationConsole(op)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_args(p, "operator")
+    g = p.add_argument_group("console (a person drives the master from a browser; docs/console.md)")
+    g.add_argument("--console", action="store_true", help="serve the console page; F_h comes from the person's hand")
+    g.add_argument("--console-bind", default="127.0.0.1", metavar="ADDR",
+                   help="address of the console page (default 127.0.0.1; another needs TLS and a token)")
+    g.add_argument("--console-port", type=int, default=8770, metavar="PORT", help="its port (0: any free one)")
+    g.add_argument("--console-cert", type=Path, default=None, metavar="PEM", help="TLS certificate of the page")
+    g.add_argument("--console-key", type=Path, default=None, metavar="PEM", help="... and its private key")
+    g.add_argument("--viewer-url", default=None, metavar="URL", help="the live Rerun web viewer the page links to")
+    g.add_argument("--channel-config", type=Path, default=None, metavar="FILE.toml",
+                   help="the channel's impairments: the console's sliders start from them")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -84,6 +100,8 @@ class OperatorRun(RoleRun):
         node.open_telemetry()
         node.start_d_sm = self.d  # when leading: the slave conceals with the playout delay actually used here
         self.peers = ("slave",) if args.direct else ("slave", "channel")
+        self.console = _open_console(self) if args.console else None
+        self.stopped_by_person = False
 
     def wait(self) -> Start | None:
         # leading: sync to the slave's clock while everything is idle, before the start
@@ -101,9 +119,11 @@ class OperatorRun(RoleRun):
                            f"offset slave - operator {snap['offset'] * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
         self.master = MasterStation(scen.plant, Ts)
         self.side = make_operator_side(scen)  # the controller's operator half; conceal, then fade, as teleop sim
-        self.human = human.make(scen, np.arange(N) * Ts)  # the force profile, or the arm on an intended motion
+        # the person's hand through the console, or the force profile, or the arm on an intended motion
+        self.human = self.console.hand if self.console is not None else human.make(scen, np.arange(N) * Ts)
         self.tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed", "state",
-                                                   "felt_gain", "period_error_ms", "x_int")}
+                                                   "felt_gain", "period_error_ms", "x_int")
+                   + (("hand",) if self.console is not None else ())}
         self.ticker = Ticker(start.epoch, Ts)
         self.logged_events = 0
         self.own_offset_until = -1  # after a clock step, trust only our own estimate for a while
@@ -123,8 +143,10 @@ class OperatorRun(RoleRun):
         out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late, X_m=X_m, F_h=F_h)
         F_ef = out.F_e_felt
         tr["x_m"][n], tr["v_m"][n] = X_m
-        tr["F_h"][n], tr["F_e_felt"][n], tr["x_int"][n] = F_h, F_ef, self.human.x_int[n]
+        tr["F_h"][n], tr["F_e_felt"][n], tr["x_int"][n] = F_h, F_ef, self.human.intended(n)
         self.master.step(F_h, F_ef)
+        if self.console is not None:
+            self.console.after_tick(n, vec, out.state)
         ms = self.side.sample_out(self.master.X, F_h, F_ef)  # the physics and the controller's extras
         self.pub.put(node.seal(encode(MasterSample(seq=n + 1, k=n + 1, t_send=time.time(), x_m=ms.x_m, v_m=ms.v_m,
                                                    F_h=F_h, F_e_felt=F_ef, ext=ms.ext))))
@@ -159,11 +181,14 @@ class OperatorRun(RoleRun):
                 "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
                                "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
-                "force": node.scen.force.name, "operator_model": node.scen.operator.model,
+                "force": node.scen.force.name,
+                "operator_model": "console" if self.console is not None else node.scen.operator.model,
                 "motion": node.scen.operator.motion if node.scen.operator.model == "arm" else None, "realtime": getattr(node, "realtime", None),
                 "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
                 "status_unreadable": node.status_unreadable,
-                "cpu_s": self.cpu_s(), "gc": self.gc_summary()}
+                "cpu_s": self.cpu_s(), "gc": self.gc_summary(),
+                "console": None if self.console is None else self.console.summary(),
+                "stopped_by_person": self.stopped_by_person}
 
     def finish(self) -> int:
         node, n_done, st = self.node, self.n_done, self.rx.buf
@@ -174,4 +199,6 @@ class OperatorRun(RoleRun):
                          f"{st.taken_ok}, late {st.late}, lost {st.lost}, concealed {self.side.sup.concealed}; max "
                          f"|F_e felt| {float(np.max(np.abs(felt))) if n_done else 0.0:.2f} N; missed deadlines "
                          f"{self.ticker.stats.missed}")
-        return 0 if n_done == self.N else 130
+        if self.console is not None:
+            self.console.close()
+        return 0 if n_done == self.N or self.stopped_by_person else 130

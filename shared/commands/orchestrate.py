@@ -124,6 +124,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the slave a core each, the channel a third if there is one (docs/one-khz.md, "
                         "\"Margin, pinning and priorities\"); none: the scheduler places every thread")
     add_rt_args(p, cpus=False)  # passed to operator, channel and slave; the orchestrator's embedded router too
+    add_console_args(p)
+
+
+CONSOLE_DEFAULT_S = 3600.0  # a console run without --duration lasts until stopped, at most this long
+
+
+def add_console_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("console (a person drives the master from a browser; docs/console.md)")
+    g.add_argument("--console", action="store_true",
+                   help="serve the operator console: you drive the master with the mouse, a finger, the keys or a "
+                        "gamepad and see the slave press on its environment; the run lasts until you press Stop "
+                        f"or Ctrl-C (at most --duration, default {CONSOLE_DEFAULT_S:g} s); implies --allow-hold")
+    g.add_argument("--console-port", type=int, default=8770, metavar="PORT", help="its port (default 8770; 0: any)")
+    g.add_argument("--console-bind", default="127.0.0.1", metavar="ADDR",
+                   help="its address (default 127.0.0.1; another needs --console-cert/--console-key and prints a "
+                        "one-time token URL; or use an SSH tunnel, docs/console.md)")
+    g.add_argument("--console-cert", type=Path, default=None, metavar="PEM", help="the page's TLS certificate")
+    g.add_argument("--console-key", type=Path, default=None, metavar="PEM", help="... and its private key")
 
 
 class Status:
@@ -262,6 +280,14 @@ def _child_cmd(role: str, a: argparse.Namespace, endpoint: str, name: str, parts
         cmd += ["--allow-hold"]
     if role == "operator" and a.force_csv is not None:
         cmd += ["--force-csv", str(a.force_csv)]
+    if role == "operator" and getattr(a, "console", False):
+        cmd += ["--console", "--console-port", str(a.console_port), "--console-bind", a.console_bind]
+        if a.console_cert is not None and a.console_key is not None:
+            cmd += ["--console-cert", str(a.console_cert), "--console-key", str(a.console_key)]
+        if getattr(a, "viewer_web_url", None):
+            cmd += ["--viewer-url", a.viewer_web_url]
+        if a.channel_config is not None:
+            cmd += ["--channel-config", str(a.channel_config)]
     if role == "channel":
         cmd += ["--seed", str(a.seed)]
         if a.channel_config is not None:
@@ -273,6 +299,18 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
     """Every front-door check, before anything starts: one-line ValueErrors (exit 2), and warnings."""
     from ..core.impairments import load_channel_config
 
+    if getattr(a, "console", False):
+        from ...operator.console import is_loopback
+
+        if a.force_csv is not None:
+            raise ValueError("--console and --force-csv exclude each other: the person's hand is the force")
+        if not is_loopback(a.console_bind) and (a.console_cert is None or a.console_key is None):
+            raise ValueError(f"--console-bind {a.console_bind}: a console reachable from other machines needs TLS "
+                             "(--console-cert and --console-key); or keep 127.0.0.1 and use an SSH tunnel "
+                             "(docs/console.md)")
+        if a.duration is None:
+            a.duration = CONSOLE_DEFAULT_S
+        a.allow_hold = True  # a person raising the delay past h makes the slave hold: that is the lesson
     scen, notes = scenario_for(a.scenario, a.duration, a.force_csv, getattr(a, "controller", None),
                                getattr(a, "motion", None))
     if a.no_channel and (a.channel_config is not None or a.restart_channel_after is not None):
@@ -540,6 +578,12 @@ class _Run:
         self.viewer = None
         self.monitor: _Child | None = None
         self.rerun_url = self._viewer_sink()
+        self.a.viewer_web_url = self.viewer.web_url if self.viewer is not None else None  # the console links it
+        console = getattr(self.a, "console", False)
+        # the leader lets the console's operator change the network live (docs/console.md)
+        self.netctl = "operator" if console and not self.a.no_channel else None
+        self.person_stopped = False
+        self.console_url: str | None = None
         info = self.run_info()
         (self.out / "attach.json").write_text(json.dumps(info, indent=2) + "\n")
         print(f"teleop run: session {self.name} on router {self.endpoint}, "
@@ -564,7 +608,8 @@ class _Run:
                     sig.allow()
                     if self._wait_ready():
                         self.epoch = publish_start(router, self.keys, self.scen.steps, leader="orchestrator",
-                                                   nonce=self.nonce, auth=self.auth, d_sm=self.d_sm)
+                                                   nonce=self.nonce, auth=self.auth, d_sm=self.d_sm,
+                                                   netctl=self.netctl)
                         self._supervise()
                     sig.hold()
                 except Interrupted as e:
@@ -585,9 +630,19 @@ class _Run:
                 print(file=sys.stderr)
         return self._finish()
 
+    def _announce_console(self) -> None:
+        """Print the console's URL once the operator has written it (parts/console.json)."""
+        if self.console_url is not None or not getattr(self.a, "console", False):
+            return
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            self.console_url = json.loads((self.parts / "console.json").read_text())["url"]
+            print(f"teleop run: console at {self.console_url} (Stop on the page or Ctrl-C ends the run)",
+                  file=sys.stderr, flush=True)
+
     def _wait_ready(self) -> bool:
         deadline = time.time() + 60
         while not self.status.ready(self.roles + (["monitor"] if self._monitor_up() else [])):
+            self._announce_console()
             for c in self._poll():
                 self.say(f"{c.name} exited before the start ({_exit_text(c.rc)}); last log lines: {c.tail(5)}")
                 self.not_ready = True
@@ -608,12 +663,13 @@ class _Run:
             now = time.time()
             if now >= next_pub:  # late joiners (a restarted channel) take the same start
                 publish_start(self.router, self.keys, self.scen.steps, leader="orchestrator", epoch=self.epoch,
-                              nonce=self.nonce, auth=self.auth, d_sm=self.d_sm)
+                              nonce=self.nonce, auth=self.auth, d_sm=self.d_sm, netctl=self.netctl)
                 next_pub = now + REPUBLISH_S
             for c in self._poll():
                 self._exited(c)
-            if self.crashed is not None:
+            if self.crashed is not None or self.person_stopped:
                 return
+            self._announce_console()
             if self.restart_at is not None and now >= self.restart_at:
                 self.restart_at = None
                 if self._peers_running():
@@ -642,6 +698,11 @@ class _Run:
 
     def _exited(self, c: _Child) -> None:
         assert c.rc is not None
+        if c.role == "operator" and c.rc == 0 and getattr(self.a, "console", False):
+            self.person_stopped = True  # the console's Stop: the run ends here, for every process
+            self.event("console_stop", "the person stopped the run from the console")
+            self.say("stopped from the console")
+            return
         if c.role == "slave" and c.rc == SLAVE_EXIT_HELD:
             self.held = True
             self.event("slave_held", "the slave held because the measured delay exceeded h (see its events)")
@@ -695,6 +756,8 @@ class _Run:
 
     # ---- results ----------------------------------------------------------------------------------
     def _code(self) -> int:
+        if self.interrupted == signal.SIGINT and getattr(self.a, "console", False):
+            return 0  # Ctrl-C is how a person ends a console run
         if self.interrupted is not None:
             return 128 + self.interrupted
         if self.not_ready:

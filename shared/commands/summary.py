@@ -12,7 +12,7 @@ import numpy as np
 
 from ..core.force_predict import floor_metrics
 from ..core.metrics import bilateral_metrics, coincident_stalls, tracking_metrics
-from ..core.scenario import Scenario
+from ..core.scenario import Scenario, replay_scenario
 from ..core.sim import simulate
 
 
@@ -70,10 +70,21 @@ def _same_faults(ref: Scenario, chs: list[dict]) -> object:
         cfg = {d: ImpairmentConfig.from_dict(chs[0]["config"][d]) for d in ("ms", "sm")}
     except (KeyError, ValueError):
         return None
+    changes = live_changes(chs[0])
     plain = all(c == ImpairmentConfig(delay_s=c.delay_s) for c in cfg.values())
-    if plain or ref.dgpc.placement != "slave":
+    if (plain and not changes) or ref.dgpc.placement != "slave":
         return None
-    return simulate(ref, check=False, channel=cfg, seed=int(chs[0]["seed"]), poles=False)
+    return simulate(ref, check=False, channel=cfg, seed=int(chs[0]["seed"]), poles=False, changes=changes)
+
+
+def live_changes(ch: dict) -> dict[str, list]:
+    """The console's live network changes the channel applied: {dir: [(k, ImpairmentConfig)]}."""
+    from ..core.impairments import ImpairmentConfig
+
+    out: dict[str, list] = {"ms": [], "sm": []}
+    for c in ch.get("changes", []):
+        out[c["dir"]].append((int(c["k"]), ImpairmentConfig.from_dict(c["config"])))
+    return out if out["ms"] or out["sm"] else {}
 
 
 @dataclass
@@ -175,16 +186,21 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     op, sl, chs, missing = P.op, P.sl, P.chs, P.missing
     n_op, n_sl = P.n_op, P.n_sl
     N = min(n_op, n_sl)  # steps both ends have
+    person = op is not None and op.get("operator_model") == "console"
+    if person and P.top is not None and "F_h" in P.top:  # the offline run replays the person's F_h (issue 21)
+        scen = replay_scenario(scen, P.top["F_h"])
     d_ms = sl["d"] if sl is not None else scen.samples(scen.delay_ms)
     d_sm = op["d"] if op is not None else scen.samples(scen.delay_sm)
     tracking, diff, same_faults = _tracking(P, scen, N, d_ms, d_sm)
     partial_parts = [p for p, doc in (("operator", op), ("slave", sl)) if doc is not None and doc.get("partial")]
     partial_parts += [f"channel instance {c.get('instance', i + 1)}" for i, c in enumerate(chs) if c.get("partial")]
-    expected = scen.steps
+    # a run the person stopped (console Stop, Ctrl-C) is complete at the steps both ends made
+    expected = N if person and (op.get("stopped_by_person") or op.get("steps", 0) < scen.steps) else scen.steps
     short = [f"{r}: {n} of {expected} steps" for r, n in (("operator", n_op), ("slave", n_sl)) if n < expected]
     partial = bool(missing or partial_parts or short)  # before the directions add to missing, as always
     summary = {
-        "scenario": scen.name, "controller": scen.controller, "operator_model": scen.operator.model,
+        "scenario": scen.name, "controller": scen.controller,
+        "operator_model": "console" if person else scen.operator.model,
         "run_id": _get(sl, "run_id") or _get(op, "run_id"), "recording_id": rid,
         "steps": N, "Ts_s": scen.Ts,
         "partial": partial, "missing": missing, "partial_parts": partial_parts, "short": short,

@@ -41,7 +41,7 @@ ENV_KEY = "TELEOP_SAMPLE_KEY"  # hex key(s), ',' separated; how `teleop run` han
 
 UNSIGNED = "unsigned"  # no envelope (or a truncated one) where a sealed message is required
 BAD_MAC = "bad_mac"    # envelope present, tag does not verify for this run/session/direction/key
-DIRECTIONS = ("ms", "sm", "ctl")
+DIRECTIONS = ("ms", "sm", "ctl", "netctl")  # netctl: the console's live network changes
 
 
 class AuthError(ValueError):

@@ -113,6 +113,10 @@ class Operator:
         else:
             self.x_int = self.v_int = np.full(len(t), np.nan)
 
+    def intended(self, n: int) -> float:
+        """x_int(n): the intended hand position (NaN for a force profile)."""
+        return float(self.x_int[n])
+
     def force(self, n: int, X_m: np.ndarray) -> float:
         c = self.cfg
         if c.model != "arm":

@@ -10,7 +10,7 @@ import math
 import tomllib
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from statistics import NormalDist
 from typing import Any
@@ -381,6 +381,8 @@ class Impairment:
         self._delays = Stats(window=history)
         self.received = self.forwarded = self.dropped_loss = self.dropped_outage = 0
         self.duplicated = self.reordered = self.clamped = 0
+        self._changes: list[tuple[int, ImpairmentConfig]] = []  # live changes to come, by step
+        self.applied: list[tuple[int, ImpairmentConfig]] = []   # ... and those applied (from k on)
 
     def set_clock_offset(self, offset: float) -> None:
         """offset = channel_clock - sender_clock, added to t_send to get channel time."""
@@ -391,6 +393,15 @@ class Impairment:
     def set_start_time(self, t0: float) -> None:
         """Origin of the outage windows, in sender time."""
         self.t0 = float(t0)
+
+    def schedule(self, k: int, config: ImpairmentConfig) -> None:
+        """A live change (the console's network sliders): samples of step k and later are impaired
+        with `config`. Applied in `process` by step index, so the channel and the offline link switch
+        at the same sample whatever the arrival times; the random streams go on unchanged."""
+        if config.trace_file != self.config.trace_file:
+            raise ValueError("a live change cannot add or remove a delay trace")
+        self._changes.append((int(k), config))
+        self._changes.sort(key=lambda c: c[0])
 
     def _draw_delay(self, seq: int) -> float:
         u = self._u_delay.next()
@@ -421,15 +432,20 @@ class Impairment:
             return lost
         return False
 
-    def process(self, seq: int, t_send: float, t_arrival: float, t_nominal: float | None = None) -> list[float]:
+    def process(self, seq: int, t_send: float, t_arrival: float, t_nominal: float | None = None,
+                k: int | None = None) -> list[float]:
         """Channel-clock times at which to forward copies of this sample ([] = dropped).
 
         t_send is the sender's timestamp (sender clock), t_arrival the channel's receive time.
         The delay is applied from t_send + offset; a release already in the past is clamped to
-        t_arrival. Call in arrival order.
+        t_arrival. k: the sample's step (for the live changes; seq when not given). Call in
+        arrival order.
         """
         if not (math.isfinite(t_send) and math.isfinite(t_arrival)):
             raise ValueError(f"t_send and t_arrival must be finite, got {t_send}, {t_arrival}")
+        while self._changes and self._changes[0][0] <= (seq if k is None else k):
+            self.config = self._changes[0][1]
+            self.applied.append(self._changes.pop(0))
         self.received += 1
         delay = self._draw_delay(seq)
         lost = self._draw_loss()
@@ -480,6 +496,53 @@ class Impairment:
             "clamped": self.clamped,
             "delay": self._delays.summary(defer),
         }
+
+
+NET_LIMITS = {"delay_s": (0.0, 5.0), "jitter_s": (0.0, 1.0), "loss": (0.0, 0.9)}  # the sliders' ranges
+
+
+@dataclass(frozen=True)
+class NetSetting:
+    """One direction's live network setting (the console's sliders): a base one-way delay, a uniform
+    jitter of +/- jitter_s around it, a Bernoulli loss. Everything else of the direction's config
+    (duplicates, reorder, outages) stays as the channel config set it."""
+
+    delay_s: float
+    jitter_s: float = 0.0
+    loss: float = 0.0
+
+    @classmethod
+    def of(cls, cfg: ImpairmentConfig) -> NetSetting:
+        j = cfg.jitter.half_width_s if cfg.jitter.kind == "uniform" else 0.0
+        p = cfg.loss.p if cfg.loss.kind == "bernoulli" else 0.0
+        return cls(cfg.delay_s, j, p)
+
+    @classmethod
+    def from_msg(cls, m: Mapping[str, Any]) -> NetSetting:
+        """From a control message's fields; ValueError (one line) when out of NET_LIMITS."""
+        vals = {}
+        for name, (lo, hi) in NET_LIMITS.items():
+            v = m.get(name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
+                raise ValueError(f"{name} = {v!r}: give a number in [{lo}, {hi}]")
+            vals[name] = float(v)
+        if vals["jitter_s"] > vals["delay_s"]:
+            raise ValueError(f"jitter_s = {vals['jitter_s']} exceeds delay_s = {vals['delay_s']}: the delay must stay >= 0")
+        return cls(**vals)
+
+    def apply(self, base: ImpairmentConfig) -> ImpairmentConfig:
+        """base with this delay, jitter and loss (ValueError when base keeps its delays in a trace,
+        or has a loss model other than Bernoulli that a slider would silently replace)."""
+        if base.trace_file is not None:
+            raise ValueError("this direction's delays come from a trace file: the delay cannot be set live")
+        if base.loss.kind == "gilbert_elliott":
+            raise ValueError("this direction has a Gilbert-Elliott loss: the loss cannot be set live")
+        jitter = JitterConfig("uniform", half_width_s=self.jitter_s) if self.jitter_s > 0 else JitterConfig()
+        loss = LossConfig("bernoulli", p=self.loss) if self.loss > 0 else LossConfig()
+        return replace(base, delay_s=self.delay_s, jitter=jitter, loss=loss)
+
+    def to_dict(self) -> dict[str, float]:
+        return {"delay_s": self.delay_s, "jitter_s": self.jitter_s, "loss": self.loss}
 
 
 def load_channel_config(path: Path | None, delay_ms: float, delay_sm: float) -> dict[str, ImpairmentConfig]:

@@ -13,6 +13,7 @@ only for a sample whose emulated delay puts it within that margin of its tick.
 from __future__ import annotations
 
 import heapq
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -22,8 +23,11 @@ from .impairments import Impairment, ImpairmentConfig
 class ImpairedLink:
     """One direction: put(k, vec) at the sender's tick k-1, get(k) at the receiver's tick k+d."""
 
-    def __init__(self, cfg: ImpairmentConfig, seed: int, d: int, Ts: float):
+    def __init__(self, cfg: ImpairmentConfig, seed: int, d: int, Ts: float,
+                 changes: Sequence[tuple[int, ImpairmentConfig]] = ()):
         self.imp = Impairment(cfg, seed)  # t0 = 0: outage windows are relative to the epoch
+        for k, c in changes:  # the live network changes the channel applied, from step k on
+            self.imp.schedule(k, c)
         self.d, self.Ts = d, Ts
         self._by_k: dict[int, tuple[float, np.ndarray]] = {}  # earliest arrival of each k
         self._late: list[tuple[float, int]] = []  # (arrival, k) of samples whose tick has passed

@@ -9,9 +9,12 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from .dgpc import ActuatorLimits, DGPCConfig
 from .force_predict import ForcePredictorConfig
 from .forces import ForceProfile
+from .hand import CouplingConfig
 from .human import OperatorConfig
 from .models import MechParams, PlantParams
 from .supervisor import SupervisorConfig
@@ -47,6 +50,7 @@ class Scenario:
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)  # loss, gaps, dead peers
     force_predictor: ForcePredictorConfig = field(default_factory=ForcePredictorConfig)  # F_h over (26)
     operator: OperatorConfig = field(default_factory=OperatorConfig)  # force profile or an arm on a motion
+    console: CouplingConfig = field(default_factory=CouplingConfig)  # a person's hand (teleop console)
     # per-controller overrides, {name: {key: value}} (TOML [controller_params.NAME]); each scheme checks its own
     controller_params: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -88,6 +92,7 @@ class Scenario:
         from . import controllers
 
         self.operator.validate()
+        self.console.validate()
         if not controllers.registered(self.controller):
             problems.append(f"controller = {self.controller!r}: use one of {', '.join(controllers.NAMES)}")
         for name in self.controller_params:
@@ -160,7 +165,7 @@ def builtin() -> dict[str, Scenario]:
 
 
 _TOP = {"name", "description", "duration", "delay_ms", "delay_sm", "transport_margin", "controller", "base", "dgpc", "plant",
-        "model", "force", "pd", "limits", "supervisor", "force_predictor", "operator", "controller_params"}
+        "model", "force", "pd", "limits", "supervisor", "force_predictor", "operator", "console", "controller_params"}
 
 
 def _type_name(tp: Any) -> str:
@@ -273,6 +278,8 @@ def _tables(scen: Scenario, data: dict[str, Any], path: Path) -> Scenario:
                                                    scen.force_predictor))
     if "operator" in data:
         scen = replace(scen, operator=_take(data["operator"], OperatorConfig, "operator", scen.operator))
+    if "console" in data:
+        scen = replace(scen, console=_take(data["console"], CouplingConfig, "console", scen.console))
     if "controller_params" in data:
         cp = data["controller_params"]
         if not isinstance(cp, dict) or not all(isinstance(v, dict) for v in cp.values()):
@@ -320,3 +327,16 @@ def load(name_or_path: str) -> Scenario:
     if name_or_path.endswith(".toml") or Path(name_or_path).exists():
         return from_toml(name_or_path)
     raise ValueError(f"unknown scenario {name_or_path!r}: use one of {sorted(b)} or a .toml file")
+
+
+def replay_scenario(scen: Scenario, F_h: np.ndarray) -> Scenario:
+    """The scenario a console run replays offline: the person's F_h of every tick as the force profile
+    (a table on the tick grid, so the profile gives back each recorded value exactly), the operator a
+    force profile, the duration the recorded steps. The master then sees the same F_h and the same
+    felt force as in the run, so the offline run is the distributed one (issue 21, item 3)."""
+    F = np.asarray(F_h, float)
+    if F.size < 2 or not np.all(np.isfinite(F)):
+        raise ValueError("a replay needs at least two recorded steps of finite F_h")
+    t = np.arange(F.size) * scen.Ts
+    return replace(scen, force=ForceProfile("console", (tuple(t.tolist()), tuple(F.tolist()))),
+                   operator=replace(scen.operator, model="force"), duration=F.size * scen.Ts)

@@ -297,16 +297,17 @@ class SimResult:
     links: dict | None = None
 
 
-def make_links(scen: Scenario, channel: dict, seed: int) -> dict:
+def make_links(scen: Scenario, channel: dict, seed: int, changes: dict | None = None) -> dict:
     """ImpairedLinks for both directions, seeded as the channel process seeds them (ms: seed,
-    sm: seed + 1)."""
+    sm: seed + 1); changes: {"ms": [(k, ImpairmentConfig)], ...}, the live changes the channel made."""
     from .link import ImpairedLink
 
     if scen.dgpc.placement != "slave":
         raise ValueError(f"scenario {scen.name!r}: impairments need placement = 'slave' (the supervisor's "
                          "hold and resume run where the controller sees fresh slave data)")
-    return {"ms": ImpairedLink(channel["ms"], seed, scen.samples(scen.delay_ms), scen.Ts),
-            "sm": ImpairedLink(channel["sm"], seed + 1, scen.samples(scen.delay_sm), scen.Ts)}
+    ch = changes or {}
+    return {"ms": ImpairedLink(channel["ms"], seed, scen.samples(scen.delay_ms), scen.Ts, ch.get("ms", [])),
+            "sm": ImpairedLink(channel["sm"], seed + 1, scen.samples(scen.delay_sm), scen.Ts, ch.get("sm", []))}
 
 
 TRACE_NAMES = ("x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "F_e_felt", "u_s", "w", "dw", "e", "x_m_pred",
@@ -314,12 +315,13 @@ TRACE_NAMES = ("x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "F_e_felt", "u_s", "w",
 
 
 def simulate(scen: Scenario, check: bool = True, channel: dict | None = None, seed: int = 1,
-             poles: bool = True) -> SimResult:
+             poles: bool = True, changes: dict | None = None) -> SimResult:
     """Run the scenario offline. channel: {"ms": ImpairmentConfig, "sm": ImpairmentConfig} applies the
-    channel's seeded impairments (impairments.load_channel_config reads them from a TOML file)."""
+    channel's seeded impairments (impairments.load_channel_config reads them from a TOML file);
+    changes: the live network changes of a console run, by direction (make_links)."""
     if check and controller_spec(scen).design_checked:
         check_stability(scen)
-    links = make_links(scen, channel, seed) if channel is not None else None
+    links = make_links(scen, channel, seed, changes) if channel is not None else None
     loop = Loop(scen, links)
     N = scen.steps
     t = np.arange(N) * scen.Ts

@@ -139,6 +139,7 @@ class Start:
     # the operator's playout delay in samples (its --playout-h), which the slave's concealment and
     # master prediction need (F_e as felt at the master); None: the scenario's delay_sm
     d_sm: int | None = None
+    netctl: str | None = None  # the role the leader lets change the network live (the console's), or none
 
 
 # a start whose epoch is further than this from the receiver's clock (beyond the run's own length
@@ -164,7 +165,11 @@ class Node:
 
             self.scen = replace(self.scen, duration=args.duration)
         self.keys = Keys(args.name, direct=args.direct)
-        self.auth = _sample_auth(role, args)
+        # the channel relays bytes and needs no key; a key ring it is given (`teleop run` passes it)
+        # only verifies the console's live network changes (on_net_ctl)
+        self.key_ring = _key_ring(role, args)
+        self.auth = self.key_ring if role in TX_DIRECTION else None
+        self.on_net_ctl: Callable[[bytes, dict], str | None] | None = None
         self._ctl_seal = self.auth.bind(self.keys.name, b"", "ctl") if self.auth is not None else None
         self._tx_seal: Seal | None = None
         self.ctl_rejected: dict[str, int] = {}
@@ -245,6 +250,7 @@ class Node:
 
     def _ctl(self, data: bytes) -> str | None:
         """Obey one control message, or say why not."""
+        raw = data
         if self._ctl_seal is not None:
             try:
                 data = self._ctl_seal.open(data)
@@ -255,6 +261,10 @@ class Node:
         if not isinstance(msg, dict):
             return "not_map"
         cmd = msg.get("cmd")
+        if cmd == "net":  # a live network change: the channel's alone (verified there, with its key ring)
+            if self.role != "channel":
+                return None
+            return self.on_net_ctl(raw, msg) if self.on_net_ctl is not None else "no_net_control"
         if cmd == "start":
             if self._start is not None:
                 return None  # the leader republishes it; the first one is the run's
@@ -272,7 +282,9 @@ class Node:
                 return "skipped_run"  # --repeat: the run a crashed predecessor was in
             if self.role != "channel" and leader != self.role and self.local_epoch(epoch, leader) < now - UNDER_WAY_S:
                 return "under_way"
-            self._start = Start(epoch, steps, leader, nonce, sealed, d_sm)
+            netctl = msg.get("netctl")
+            self._start = Start(epoch, steps, leader, nonce, sealed, d_sm,
+                                netctl if isinstance(netctl, str) else None)
             self._tx_seal = (self.auth.bind(self.keys.name, nonce, TX_DIRECTION[self.role])
                              if self.auth is not None and self.role in TX_DIRECTION else None)
             self._start_ev.set()
@@ -288,6 +300,11 @@ class Node:
             self.stop.set()
             return None
         return "unknown_cmd"
+
+    @property
+    def run_start(self) -> Start | None:
+        """The start this process took (None before it)."""
+        return self._start
 
     def opener(self, direction: str) -> Seal | None:
         """After the start: the Seal that opens the peer's samples of this run (None: unsealed)."""
@@ -753,15 +770,18 @@ def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:
 
 def publish_start(session: Any, keys: Keys, steps: int, leader: str, lead_s: float = 0.5,
                   clock: Callable[[], float] = time.time, epoch: float | None = None, nonce: bytes = b"",
-                  auth: SampleAuth | None = None, d_sm: int | None = None) -> float:
+                  auth: SampleAuth | None = None, d_sm: int | None = None, netctl: str | None = None) -> float:
     """Put the start message: epoch = now + lead_s in the leader's clock, or the given epoch when
     republishing a start already made (late joiners accept an epoch in the past). With auth it is
-    sealed (direction "ctl") and carries the run's nonce; d_sm: the operator's playout delay (samples)."""
+    sealed (direction "ctl") and carries the run's nonce; d_sm: the operator's playout delay (samples);
+    netctl: the role allowed to change the network live (the operator, when it serves the console)."""
     if epoch is None:
         epoch = clock() + lead_s
     msg = {"cmd": "start", "epoch": epoch, "steps": steps, "leader": leader, "nonce": bytes(nonce)}
     if d_sm is not None:
         msg["d_sm"] = int(d_sm)
+    if netctl is not None:
+        msg["netctl"] = netctl
     session.put(ctl_key(keys), _ctl_bytes(keys, msg, auth))
     return epoch
 
@@ -777,8 +797,15 @@ def _ctl_bytes(keys: Keys, msg: dict, auth: SampleAuth | None) -> bytes:
 
 
 def _sample_auth(role: str, args: argparse.Namespace) -> SampleAuth | None:
+    """The ring that seals and opens this role's samples (None for the channel)."""
+    ring = _key_ring(role, args)
+    return ring if role in TX_DIRECTION else None
+
+
+def _key_ring(role: str, args: argparse.Namespace) -> SampleAuth | None:
     """The key ring: --sample-key FILE, else $TELEOP_SAMPLE_KEY; refused at start when neither is
-    given without --insecure (the channel needs none: it relays bytes)."""
+    given without --insecure (the channel needs none: it relays bytes, and uses a ring it is given
+    only for the console's live network changes)."""
     insecure = getattr(args, "insecure", False)
     path = getattr(args, "sample_key", None)
     env = SampleAuth.from_env()  # always taken out of the environment
@@ -790,7 +817,18 @@ def _sample_auth(role: str, args: argparse.Namespace) -> SampleAuth | None:
     if auth is None and role in TX_DIRECTION:
         raise ValueError("no sample key: pass --sample-key FILE (make one with `teleop keygen FILE`, the same "
                          "file on the operator and the slave), or --insecure to run unsealed")
-    return auth if role in TX_DIRECTION else None
+    return auth
+
+
+def publish_net(session: Any, keys: Keys, start: Start, sender: str, seq: int, k: int, direction: str,
+                setting: dict, auth: SampleAuth | None) -> None:
+    """A live network change (the console's sliders) on the ctl key: direction's samples of step k
+    and later get `setting` at the channel. Sealed with the run's key, bound to its nonce (direction
+    "netctl"); seq increases per sender, so a replayed copy is refused."""
+    msg = {"cmd": "net", "from": sender, "nonce": bytes(start.nonce), "seq": int(seq), "k": int(k),
+           "dir": direction, **setting}
+    payload = msgpack.packb(msg, use_bin_type=True)
+    session.put(ctl_key(keys), auth.bind(keys.name, start.nonce, "netctl").seal(payload) if auth is not None else payload)
 
 
 def _tmp_for(path: Path) -> Path:

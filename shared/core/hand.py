@@ -1,0 +1,152 @@
+"""A person's hand on the master: the console's virtual coupling (issue 21), pure.
+
+The browser page sends the hand position x_hand (the cursor, a finger, a key-driven or a stick-driven
+hand) at its frame rate; the operator tick n takes the newest one and couples it to the master device
+(1) through a virtual spring-damper, the arm of shared/core/human.py with the person's hand as x_int:
+
+    F_h(n) = g(n) sat_Fmax( K_c (x_hand(n) - x_m(n)) + B_c (v_hand(n) - v_m(n)) ),
+
+held over the period. v_hand is the hand's velocity from the positions the ticks used, low-passed
+(tau_v) and clamped to v_max: the page's own timestamps are not trusted for it. g(n) in [0, 1] is the
+grasp level: it rises to 1 over grasp_s when the hand takes the handle (no jump when the hand grabs
+away from the handle) and falls to 0 over fade_s when it lets go (pointer up, the let-go key, the page
+closed or the connection lost), or when no hand sample came for stale_s (a hidden tab sends about
+1 per second, so stale_s > 1 s: a background tab keeps its grasp, a frozen one lets go).
+
+What a person is promised (docs/console.md): |F_h| <= F_max always; F_h = 0 within fade_s + Ts of a
+let-go or a closed page, and within stale_s + fade_s + Ts of the last hand sample when input just stops.
+
+Stability of the coupled master: K_c = 100 N/m and B_c = 10 N s/m are the arm's defaults; sampled at
+the paper's 20 Hz on its 1.5 kg master the coupled poles are at |z| = 0.84 (`coupled_poles`, checked in
+tests/test_hand.py, which also checks every built-in scenario's period)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .models import DiscreteMech, MechParams
+
+HELD, FADING, FREE = "held", "fading", "free"
+HAND_CODE = {FREE: 0.0, FADING: 1.0, HELD: 2.0}
+
+
+@dataclass(frozen=True)
+class CouplingConfig:
+    """Scenario TOML table [console]: the coupling, the hand's limits, the page's rates."""
+
+    K_c: float = 100.0       # N/m
+    B_c: float = 10.0        # N s/m
+    F_max: float = 20.0      # N: twice the slave's actuator limit, a firm push, never a throw
+    grasp_s: float = 0.15    # s: the grasp level's rise
+    fade_s: float = 0.5      # s: the grasp level's fall after a let-go
+    stale_s: float = 1.5     # s: no hand sample for this long is a let-go (a background tab sends ~1 Hz)
+    tau_v: float = 0.03      # s: low-pass of the hand velocity
+    v_max: float = 3.0       # m/s: the hand velocity's clamp
+    rail_min: float = -1.5   # m: the hand and the handle live on [rail_min, rail_max]
+    rail_max: float = 1.5    # m
+    key_speed: float = 0.5   # m/s: the arrow keys move the hand this fast
+
+    def validate(self) -> None:
+        problems = []
+        for k in ("K_c", "B_c", "F_max", "grasp_s", "fade_s", "stale_s", "tau_v", "v_max", "key_speed"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                problems.append(f"{k} = {v!r} must be a number >= 0")
+        for k in ("F_max", "fade_s", "grasp_s", "v_max", "key_speed"):
+            v = getattr(self, k)
+            if isinstance(v, int | float) and not isinstance(v, bool) and not v > 0:
+                problems.append(f"{k} must be > 0")
+        if not (math.isfinite(self.rail_min) and math.isfinite(self.rail_max) and self.rail_min < self.rail_max):
+            problems.append(f"rail_min = {self.rail_min!r} must be below rail_max = {self.rail_max!r}")
+        if problems:
+            raise ValueError("invalid [console]: " + "; ".join(problems))
+
+
+def coupled_poles(master: MechParams, Ts: float, K_c: float, B_c: float) -> np.ndarray:
+    """Poles of the sampled master under the held coupling force F_h(n) = -K_c x_m(n) - B_c v_m(n)
+    (the hand still): eig(A_d - B_d [K_c, B_c]) of the ZOH model (1)."""
+    m = DiscreteMech.from_params(master, Ts)
+    return np.linalg.eigvals(m.Ad - np.outer(m.Bd[:, 0], [K_c, B_c]))
+
+
+@dataclass(frozen=True, slots=True)
+class HandSample:
+    """The newest hand position the page sent, as received (t: the receiver's clock)."""
+
+    x: float     # m, on the rail
+    t: float     # s: receive time, the operator's monotonic clock
+    seq: int     # the page's counter
+    ts_ms: float  # the page's Date.now() when it sent it (latency, never control)
+
+
+@dataclass(frozen=True, slots=True)
+class HandTick:
+    F_h: float
+    x_hand: float  # NaN when no hand holds or fades
+    state: str     # HELD, FADING or FREE
+    level: float   # the grasp level g(n)
+    fresh: bool    # this tick took a hand sample no tick had used before
+
+
+class Coupling:
+    """The hand's state across ticks: call `tick` once per operator tick, with the newest hand
+    sample and the time of the last let-go (both from the console's receiver, any thread)."""
+
+    def __init__(self, cfg: CouplingConfig, Ts: float):
+        cfg.validate()
+        self.cfg, self.Ts = cfg, float(Ts)
+        self.level = 0.0
+        self.x_prev = math.nan   # the hand position the last tick used (NaN: none)
+        self.v_hand = 0.0
+        self.seq_used = -1
+        self.state = FREE
+        self.events: list[dict] = []
+
+    def tick(self, n: int, t: float, hand: HandSample | None, letgo_t: float, X_m: np.ndarray) -> HandTick:
+        c = self.cfg
+        holding = (hand is not None and t - hand.t <= c.stale_s and hand.t > letgo_t)
+        fresh = hand is not None and hand.seq != self.seq_used
+        if holding:
+            assert hand is not None
+            if fresh:
+                self.seq_used = hand.seq
+            x = min(max(hand.x, c.rail_min), c.rail_max)
+            if math.isfinite(self.x_prev) and self.state != FREE:
+                raw = (x - self.x_prev) / self.Ts
+                a = self.Ts / (self.Ts + c.tau_v)  # first-order low-pass of the tick-to-tick velocity
+                self.v_hand = min(max(self.v_hand + a * (raw - self.v_hand), -c.v_max), c.v_max)
+            else:
+                self.v_hand = 0.0
+            self.x_prev = x
+            self.level = min(1.0, self.level + self.Ts / c.grasp_s)
+            self._say(n, HELD, hand, letgo_t, t)
+        else:
+            self.v_hand = 0.0  # a hand that let go stands still where it last was
+            self.level = max(0.0, self.level - self.Ts / c.fade_s)
+            self._say(n, FADING if self.level > 0 else FREE, hand, letgo_t, t)
+        if self.state == FREE:
+            self.x_prev = math.nan
+            return HandTick(0.0, math.nan, FREE, 0.0, fresh)
+        F = c.K_c * (self.x_prev - float(X_m[0])) + c.B_c * (self.v_hand - float(X_m[1]))
+        F = self.level * min(max(F, -c.F_max), c.F_max)
+        return HandTick(float(F), self.x_prev, self.state, self.level, fresh)
+
+    def _say(self, n: int, state: str, hand: HandSample | None, letgo_t: float, t: float) -> None:
+        """Record the grasp and the let-go as events (state changes only, with the reason)."""
+        if state == self.state:
+            return
+        if state == HELD:
+            self.events.append({"n": n, "kind": "hand_grasp", "text": "the hand took the handle"})
+        elif self.state == HELD:
+            if hand is not None and letgo_t >= hand.t:
+                why = "let go (released, or the page closed or lost its connection)"
+            else:
+                why = f"no hand sample for {self.cfg.stale_s:g} s (stale input)"
+            self.events.append({"n": n, "kind": "hand_letgo",
+                                "text": f"the hand let go: {why}; F_h fades to 0 over {self.cfg.fade_s:g} s"})
+        elif state == FREE:
+            self.events.append({"n": n, "kind": "hand_free", "text": "F_h is 0: no hand on the handle"})
+        self.state = state
