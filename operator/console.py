@@ -147,7 +147,8 @@ class ConsoleServer:
             ctx.load_cert_chain(str(self.tls[0]), str(self.tls[1]))
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         async with serve(self._handler, self.bind, self.port, process_request=self._http, ssl=ctx,
-                         max_size=64 * MAX_MSG, max_queue=64, ping_interval=5, ping_timeout=10) as server:
+                         max_size=64 * MAX_MSG, max_queue=64, ping_interval=5, ping_timeout=10,
+                         open_timeout=5, close_timeout=1) as server:
             port = server.sockets[0].getsockname()[1]
             host = self.bind if ":" not in self.bind else f"[{self.bind}]"
             self.url = f"{'https' if ctx else 'http'}://{host}:{port}/" + (f"?token={self.token}" if self.token else "")
@@ -168,13 +169,13 @@ class ConsoleServer:
         if path == "/ws":
             return None  # the WebSocket handshake goes on
         if path in ("/", "/index.html"):
-            resp = connection.respond(http.HTTPStatus.OK, "")
+            from websockets.datastructures import Headers
+            from websockets.http11 import Response
+
             body = PAGE.read_bytes()
-            resp.body = body
-            resp.headers["Content-Type"] = "text/html; charset=utf-8"
-            resp.headers["Content-Length"] = str(len(body))
-            resp.headers["Cache-Control"] = "no-store"
-            return resp
+            return Response(200, "OK", Headers([("Content-Type", "text/html; charset=utf-8"),
+                                                ("Content-Length", str(len(body))), ("Cache-Control", "no-store"),
+                                                ("Connection", "close")]), body)
         return connection.respond(http.HTTPStatus.NOT_FOUND, "not found\n")
 
     # ---- WebSocket ---------------------------------------------------------------------------------

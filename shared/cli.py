@@ -21,8 +21,17 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from .commands.offline import run_to_dir
+    from .commands.offline import replay, run_to_dir
     from .runtime.frontdoor import scenario_for, warn
+
+    if args.replay is not None:
+        try:
+            doc = replay(args.replay, None if args.scenario == "paper-1" else args.scenario, args.controller)
+        except ValueError as e:
+            print(f"teleop sim: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(doc, indent=2))
+        return 0
 
     try:
         scen, notes = scenario_for(args.scenario, args.duration, args.force_csv, args.controller, args.motion)
@@ -220,8 +229,11 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
                    help="apply the channel's impairments offline ([ms], [sm]; docs/channel.md), seeded as "
                         "`teleop run --channel-config` seeds them")
     s.add_argument("--seed", type=int, default=1, help="seed of the impairment random streams (as teleop run)")
-    s.add_argument("--no-figure", action="store_true")
-    s.add_argument("--no-recording", action="store_true")
+    s.add_argument("--no-figure", action="store_true", help="write no figure.png")
+    s.add_argument("--no-recording", action="store_true", help="write no recording.rrd")
+    s.add_argument("--replay", type=Path, default=None, metavar="RUN_DIR",
+                   help="replay a `teleop run` folder offline (a console run with its person, the channel's faults "
+                        "and live changes) and print how far its x_s is from the run's")
     from .runtime.frontdoor import add_controller_args
 
     add_controller_args(s)
@@ -250,11 +262,26 @@ def _add_processes(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("run", help="local multi-process run: router, channel, slave, operator")
     orchestrate.add_arguments(s)
     s.set_defaults(func=orchestrate.run)
+    s = sub.add_parser("console", help="drive the master yourself from a browser: teleop run --console, with the "
+                                       "live Rerun web viewer (docs/console.md)")
+    orchestrate.add_arguments(s)
+    s.add_argument("--no-web", action="store_true", help="no Rerun web viewer beside the console")
+    s.set_defaults(func=_cmd_console)
     s = sub.add_parser("router", help="embedded Zenoh router (for hosts without zenohd)")
     from .runtime.session import SessionOptions
 
     SessionOptions.add_arguments(s)
     s.set_defaults(func=_cmd_router)
+
+
+def _cmd_console(args: argparse.Namespace) -> int:
+    """`teleop console`: `teleop run --console`, serving the Rerun web viewer unless another view is asked."""
+    from .commands import orchestrate
+
+    args.console = True
+    if not (args.viewer or args.rerun_url or args.no_web):
+        args.serve_web = True
+    return orchestrate.run(args)
 
 
 def _add_summarize(sub: argparse._SubParsersAction) -> None:

@@ -97,3 +97,38 @@ def run_to_dir(scen: Scenario, out: Path, force_csv: Path | None = None, figure:
         rec.flush()
         rec.disconnect()
     return doc
+
+
+def replay(run_dir: Path, scenario: str | None = None, controller: str | None = None) -> dict:
+    """`teleop sim --replay RUN_DIR`: the offline run of a distributed run folder (teleop run --out)
+    with what the run recorded: the operator's F_h of every tick (a console run's person, a force
+    profile's values), the channel's seeded impairments and its live network changes, the playout
+    delays both ends used. Returns the comparison of x_s with the run's own, step by step."""
+    from ..core.impairments import ImpairmentConfig
+    from ..core.scenario import load, replay_scenario, with_overrides
+    from .summary import live_changes
+
+    parts = Path(run_dir) / "parts"
+    try:
+        summary = json.loads((Path(run_dir) / "summary.json").read_text())
+        op = json.loads((parts / "operator.json").read_text())
+        sl = json.loads((parts / "slave.json").read_text())
+        top, tsl = np.load(parts / "operator.npz"), np.load(parts / "slave.npz")
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--replay {run_dir}: not a finished run folder of `teleop run` ({e})") from None
+    scen = with_overrides(load(scenario or summary["scenario"]), controller or op.get("controller"))
+    N = min(len(top["F_h"]), len(tsl["x_s"]))
+    scen = replace(replay_scenario(scen, top["F_h"][:N]), delay_ms=sl["d"] * scen.Ts, delay_sm=op["d"] * scen.Ts)
+    channel, seed, changes = None, 1, {}
+    ch_path = parts / "channel.json"
+    if ch_path.exists():
+        ch = json.loads(ch_path.read_text())
+        channel = {d: ImpairmentConfig.from_dict(ch["config"][d]) for d in ("ms", "sm")}
+        seed, changes = int(ch["seed"]), live_changes(ch)
+    res = simulate(scen, check=False, channel=channel, seed=seed, poles=False, changes=changes)
+    diff = np.abs(res.traces["x_s"][:N] - tsl["x_s"][:N])
+    return {"run": str(run_dir), "steps": N, "scenario": scen.name, "controller": scen.controller,
+            "operator_model": op.get("operator_model"), "live_changes": sum(len(v) for v in changes.values()),
+            "max_abs_diff_x_s_m": float(diff.max()) if N else None,
+            "max_abs_diff_x_m_m": float(np.max(np.abs(res.traces["x_m"][:N] - top["x_m"][:N]))) if N else None,
+            "first_step_over_1e-9": int(np.argmax(diff > 1e-9)) if np.any(diff > 1e-9) else None}

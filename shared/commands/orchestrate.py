@@ -40,7 +40,7 @@ import zenoh
 
 from ..core.auth import ENV_KEY, NONCE_LEN, SampleAuth
 from ..core.protocol import Keys
-from ..core.scenario import Scenario
+from ..core.scenario import Scenario, load
 from ..runtime.frontdoor import OutDir, add_controller_args, scenario_for, seconds, warn
 from ..runtime.node import publish_start, publish_stop
 from ..runtime.procs import die_with_parent
@@ -311,6 +311,10 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
         if a.duration is None:
             a.duration = CONSOLE_DEFAULT_S
         a.allow_hold = True  # a person raising the delay past h makes the slave hold: that is the lesson
+        if getattr(a, "controller", None) is None and load(a.scenario).controller == "dgpc":
+            # a person is faster than the paper's profile: the DGPC that plans within the actuator's limits
+            # (docs/dgpc-qp.md; docs/console.md has the offline numbers behind this choice)
+            a.controller = "dgpc-qp"
     scen, notes = scenario_for(a.scenario, a.duration, a.force_csv, getattr(a, "controller", None),
                                getattr(a, "motion", None))
     if a.no_channel and (a.channel_config is not None or a.restart_channel_after is not None):

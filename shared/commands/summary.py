@@ -189,6 +189,8 @@ def assemble(out: Path, scen: Scenario, rid: str, channel: bool = True, wall_s: 
     person = op is not None and op.get("operator_model") == "console"
     if person and P.top is not None and "F_h" in P.top:  # the offline run replays the person's F_h (issue 21)
         scen = replay_scenario(scen, P.top["F_h"])
+        t = np.arange(len(P.top["F_h"])) * scen.Ts  # force.csv: `teleop sim --force-csv` replays it as well
+        (out / "force.csv").write_text("t,F_h\n" + "".join(f"{a!r},{b!r}\n" for a, b in zip(t.tolist(), P.top["F_h"].tolist(), strict=True)))
     d_ms = sl["d"] if sl is not None else scen.samples(scen.delay_ms)
     d_sm = op["d"] if op is not None else scen.samples(scen.delay_sm)
     tracking, diff, same_faults = _tracking(P, scen, N, d_ms, d_sm)

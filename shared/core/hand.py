@@ -6,8 +6,18 @@ hand) at its frame rate; the operator tick n takes the newest one and couples it
 
     F_h(n) = g(n) sat_Fmax( K_c (x_hand(n) - x_m(n)) + B_c (v_hand(n) - v_m(n)) ),
 
-held over the period. v_hand is the hand's velocity from the positions the ticks used, low-passed
-(tau_v) and clamped to v_max: the page's own timestamps are not trusted for it. g(n) in [0, 1] is the
+held over the period. The page's samples come at its own rate (60 Hz in a current browser, 20-30 Hz
+from a driven or a busy page), beating against the ticks: the newest sample alone makes x_hand a
+staircase whose steps, through K_c and B_c, are F_h noise that the DGPC's one-second prediction
+amplifies (offline, dgpc-qp on a 0.3 m, 8 s sway: RMS |x_s - x_hand| 0.061 m at 60 Hz and 0.164 m at
+30 Hz with the newest sample, against 0.028-0.030 m at every rate with the estimate below; docs/console.md).
+So the hand is dead-reckoned to the tick. Each sample carries ts, the page's time of the position it
+holds (the pointer event's; a page re-sends an unchanged position with its old ts). Between the last two
+positions the ticks saw, v_hand = (x_1 - x_0) / (ts_1 - ts_0), clamped to v_max (0 unless ts_1 - ts_0 is
+in (0, 0.25] s: a page clock that jumps, or a forged ts, gives no velocity), and x_hand(n) = x_1 + v_hand
+(t_n - t_1), t_1 the arrival of position 1, while t_n - t_1 <= lead_max_s; a hand with no new position
+for longer has stopped: x_hand = x_1, v_hand = 0.
+g(n) in [0, 1] is the
 grasp level: it rises to 1 over grasp_s when the hand takes the handle (no jump when the hand grabs
 away from the handle) and falls to 0 over fade_s when it lets go (pointer up, the let-go key, the page
 closed or the connection lost), or when no hand sample came for stale_s (a hidden tab sends about
@@ -43,7 +53,7 @@ class CouplingConfig:
     grasp_s: float = 0.15    # s: the grasp level's rise
     fade_s: float = 0.5      # s: the grasp level's fall after a let-go
     stale_s: float = 1.5     # s: no hand sample for this long is a let-go (a background tab sends ~1 Hz)
-    tau_v: float = 0.03      # s: low-pass of the hand velocity
+    lead_max_s: float = 0.06  # s: no new position for longer is a hand at rest (a 60 Hz page: 17 ms apart)
     v_max: float = 3.0       # m/s: the hand velocity's clamp
     rail_min: float = -1.5   # m: the hand and the handle live on [rail_min, rail_max]
     rail_max: float = 1.5    # m
@@ -51,7 +61,7 @@ class CouplingConfig:
 
     def validate(self) -> None:
         problems = []
-        for k in ("K_c", "B_c", "F_max", "grasp_s", "fade_s", "stale_s", "tau_v", "v_max", "key_speed"):
+        for k in ("K_c", "B_c", "F_max", "grasp_s", "fade_s", "stale_s", "lead_max_s", "v_max", "key_speed"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 problems.append(f"{k} = {v!r} must be a number >= 0")
@@ -102,6 +112,8 @@ class Coupling:
         self.x_prev = math.nan   # the hand position the last tick used (NaN: none)
         self.v_hand = 0.0
         self.seq_used = -1
+        self.last_sample: HandSample | None = None  # the last new position a tick saw (the velocity's base)
+        self.t_pos = -math.inf  # its arrival
         self.state = FREE
         self.events: list[dict] = []
 
@@ -113,19 +125,23 @@ class Coupling:
             assert hand is not None
             if fresh:
                 self.seq_used = hand.seq
-            x = min(max(hand.x, c.rail_min), c.rail_max)
-            if math.isfinite(self.x_prev) and self.state != FREE:
-                raw = (x - self.x_prev) / self.Ts
-                a = self.Ts / (self.Ts + c.tau_v)  # first-order low-pass of the tick-to-tick velocity
-                self.v_hand = min(max(self.v_hand + a * (raw - self.v_hand), -c.v_max), c.v_max)
-            else:
-                self.v_hand = 0.0
-            self.x_prev = x
-            self.level = min(1.0, self.level + self.Ts / c.grasp_s)
+                prev = self.last_sample
+                if prev is None or hand.ts_ms != prev.ts_ms or hand.x != prev.x:  # a new position
+                    self.v_hand = self._velocity(hand)
+                    self.last_sample, self.t_pos = hand, hand.t
+            x1 = self.last_sample.x if self.last_sample is not None else hand.x
+            lead = max(t - self.t_pos, 0.0)
+            if lead > c.lead_max_s:
+                self.v_hand, lead = 0.0, 0.0  # no new position: the hand is at rest
+            self.x_prev = min(max(x1 + self.v_hand * lead, c.rail_min), c.rail_max)
+            self.level = self.level + self.Ts / c.grasp_s
+            self.level = 1.0 if self.level > 1.0 - 1e-9 else self.level
             self._say(n, HELD, hand, letgo_t, t)
         else:
             self.v_hand = 0.0  # a hand that let go stands still where it last was
-            self.level = max(0.0, self.level - self.Ts / c.fade_s)
+            self.last_sample = None
+            self.level = self.level - self.Ts / c.fade_s
+            self.level = 0.0 if self.level < 1e-9 else self.level  # fade_s / Ts steps exactly, not one more
             self._say(n, FADING if self.level > 0 else FREE, hand, letgo_t, t)
         if self.state == FREE:
             self.x_prev = math.nan
@@ -133,6 +149,16 @@ class Coupling:
         F = c.K_c * (self.x_prev - float(X_m[0])) + c.B_c * (self.v_hand - float(X_m[1]))
         F = self.level * min(max(F, -c.F_max), c.F_max)
         return HandTick(float(F), self.x_prev, self.state, self.level, fresh)
+
+    def _velocity(self, hand: HandSample) -> float:
+        """(x_1 - x_0) / (ts_1 - ts_0) from the page's send times, clamped; 0 without a usable pair."""
+        prev = self.last_sample
+        if prev is None or self.state == FREE:
+            return 0.0
+        dt = (hand.ts_ms - prev.ts_ms) * 1e-3
+        if not (math.isfinite(dt) and 0.0 < dt <= 0.25):
+            return 0.0
+        return min(max((hand.x - prev.x) / dt, -self.cfg.v_max), self.cfg.v_max)
 
     def _say(self, n: int, state: str, hand: HandSample | None, letgo_t: float, t: float) -> None:
         """Record the grasp and the let-go as events (state changes only, with the reason)."""
