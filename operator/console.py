@@ -44,6 +44,7 @@ MAX_MSG = 1024          # bytes: a hand sample is about 80
 RATE_HZ = 240.0         # messages per second per page (4x a 60 Hz page) ...
 BURST = 120             # ... with this burst
 SEND_HZ = 60.0          # states to each page at most this often
+HAND_LOG = 400_000      # hand samples kept for parts/console_hands.npz (about 1.9 h at 60 Hz, 16 MB)
 REASONS = ("binary", "oversized", "malformed", "flood", "outside_rail", "old_seq", "not_in_control",
            "bad_net", "net_refused", "claim_refused", "bad_token", "unknown_type", "internal")
 
@@ -95,6 +96,9 @@ class ConsoleServer:
         self.accepted = 0
         self.draw_latency_ms = Stats()           # master state to the page's drawing of it
         self.drawn: dict | None = None           # the last {n, x_m, px} a controlling page drew
+        # every accepted hand sample (arrival monotonic and wall, x, page ts, seq), the most recent
+        # HAND_LOG: parts/console_hands.npz, what the person's page actually sent
+        self.hand_log: deque[tuple[float, float, float, float, int]] = deque(maxlen=HAND_LOG)
         self.pages = 0
         self.control: Any = None                 # the controlling connection
         self._seq: dict[Any, int] = {}
@@ -280,7 +284,8 @@ class ConsoleServer:
         if seq <= self._seq.get(ws, -1):
             return "old_seq"
         self._seq[ws] = seq
-        self.hand = HandSample(float(x), time.monotonic(), seq, float(ts))
+        self.hand = h = HandSample(float(x), time.monotonic(), seq, float(ts))
+        self.hand_log.append((h.t, time.time(), h.x, h.ts_ms, h.seq))
         return None
 
     def _net(self, m: dict) -> str | None:
@@ -330,7 +335,7 @@ class ConsoleHand:
     def force(self, n: int, X_m: Any) -> float:
         hand = self.server.hand
         self.last = ht = self.coupling.tick(n, time.monotonic(), hand, self.server.letgo_t, X_m)
-        if ht.fresh and hand is not None and math.isfinite(hand.ts_ms):
+        if ht.moved and hand is not None and math.isfinite(hand.ts_ms):  # a new position: its age at the tick
             lat = time.time() * 1e3 - hand.ts_ms
             if -1e3 < lat < 6e4:  # another machine's clock can say anything: kept only when sane
                 self.pointer_latency_ms.add(lat)
@@ -450,6 +455,12 @@ class StationConsole:
         return {**self.hand.summary(), "net_requests": self.net_seq}
 
     def close(self) -> None:
+        import numpy as np
+
+        log = np.array(list(self.server.hand_log), float).reshape(-1, 5)
+        if self.node.out is not None:
+            np.savez(Path(self.node.out) / "console_hands.npz", t_mono=log[:, 0], t_wall=log[:, 1], x=log[:, 2],
+                     ts_ms=log[:, 3], seq=log[:, 4])
         st = self.server.state
         if st is not None:
             self.server.publish({**st, "ended": True, "n": st["n"] + 1})

@@ -36,24 +36,32 @@ def _path(t: float) -> float:
     return AMP * math.sin(2 * math.pi * t / PERIOD)
 
 
-def _drive(page, err_lines: list[str]) -> dict:
-    """Drag the handle along the path; check the drawing along the way; move a slider mid-way."""
+def _drive(page) -> dict:
+    """Drag the handle along the path as a person's mouse does (a move every ~16 ms); check the drawing
+    along the way; move a slider mid-way."""
     c = page.locator("#scene").bounding_box()
     y = c["y"] + c["height"] * 0.28  # on the master's rail (top)
-    x_px = lambda x: c["x"] + page.evaluate("x => window.teleopConsole.xToPx(x)", x)
+    px0, px1 = (page.evaluate("x => window.teleopConsole.xToPx(x)", x) for x in (0.0, 1.0))
+    x_px = lambda x: c["x"] + px0 + (px1 - px0) * x  # the page's own (linear) scale
     page.mouse.move(x_px(0.0), y)
     page.mouse.down()
+    # the moves through the browser's input pipeline (DevTools Input, what page.mouse uses), each with
+    # the time its position was taken, as a real mouse's event carries the time of the hardware event
+    cdp = page.context.new_cdp_session(page)
     t0 = time.time()
-    drawn, slid = [], False
-    while (t := time.time() - t0) < DRIVE_S:
-        page.mouse.move(x_px(_path(t)), y)
+    drawn, slid, i = [], False, 0
+    while (t := (now := time.time()) - t0) < DRIVE_S:
+        cdp.send("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x_px(_path(t)), "y": y, "button": "left",
+                                              "buttons": 1, "timestamp": now})
+        i += 1
         if not slid and t > DRIVE_S / 2:  # the ms delay from 1 s down to 0.5 s (within h: no sample late)
             page.eval_on_selector("#net-ms-delay_s", "e => { e.value = '0.5'; e.dispatchEvent(new Event('change')) }")
             slid = True
-        d = page.evaluate("() => window.teleopConsole.drawn")
-        if d is not None:
-            drawn.append(d | {"px_expected": page.evaluate("x => window.teleopConsole.xToPx(x)", d["x_m"])})
-        page.wait_for_timeout(30)
+        if i % 8 == 0:
+            d = page.evaluate("() => window.teleopConsole.drawn")
+            if d is not None:
+                drawn.append(d | {"px_expected": page.evaluate("x => window.teleopConsole.xToPx(x)", d["x_m"])})
+        page.wait_for_timeout(12)
     return {"drawn": drawn, "t_close": None}
 
 
@@ -82,7 +90,7 @@ def test_a_person_drives_the_master_from_the_page(tmp_path: Path) -> None:
                 page.wait_for_function("() => window.teleopConsole.state !== null && window.teleopConsole.state.n > 40",
                                        timeout=90_000)  # the run is under way (and 2 s of it at rest)
                 assert page.evaluate("() => window.teleopConsole.role") == "control"
-                drive = _drive(page, err.lines)
+                drive = _drive(page)
                 page.screenshot(path=str(tmp_path / "console.png"))
                 drive["t_close"] = time.time()
                 page.close()  # the hand still holds the handle: closing the page is the let-go
@@ -135,7 +143,7 @@ def _check_results(out: Path, drive: dict) -> None:
     assert np.max(np.abs(F_felt[win])) > max(10 * rest, 0.02)
     # the page drew the handle where the operator's master was
     drawn = [x for x in drive["drawn"] if x["n"] < len(x_m)]
-    assert len(drawn) > 100
+    assert len(drawn) > 50
     for x in drawn:
         assert x["x_m"] == x_m[x["n"]], x
         assert abs(x["px"] - x["px_expected"]) < 1.0, x

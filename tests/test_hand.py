@@ -175,3 +175,15 @@ def test_the_dead_reckoned_hand_tracks_alike_at_a_fast_and_a_slow_page():
     fast, slow = _sway(60.0), _sway(25.0)
     assert fast < 0.05 and slow < 0.05
     assert abs(slow - fast) < 0.2 * fast
+
+
+def test_only_a_sample_a_tick_uses_is_fresh():
+    """`fresh` marks the ticks whose hand sample is new and used (the pointer latency is measured on
+    them): never while the hand is let go, stale or absent."""
+    c = Coupling(CouplingConfig(), Ts)
+    X = np.zeros(2)
+    assert c.tick(0, 0.0, HandSample(0.1, 0.0, 1, 0.0), -math.inf, X).fresh
+    assert not c.tick(1, Ts, HandSample(0.1, 0.0, 1, 0.0), -math.inf, X).fresh  # the same sample again
+    gone = [c.tick(n, n * Ts, HandSample(0.1, 0.0, 1, 0.0), 0.01, X) for n in range(2, 40)]
+    assert not any(t.fresh for t in gone)
+    assert not any(c.tick(n, n * Ts, HandSample(0.1, 0.0, 2, 0.0), -math.inf, X).fresh for n in range(100, 105))

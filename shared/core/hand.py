@@ -33,6 +33,7 @@ tests/test_hand.py, which also checks every built-in scenario's period)."""
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,7 @@ class CouplingConfig:
     fade_s: float = 0.5      # s: the grasp level's fall after a let-go
     stale_s: float = 1.5     # s: no hand sample for this long is a let-go (a background tab sends ~1 Hz)
     lead_max_s: float = 0.06  # s: no new position for longer is a hand at rest (a 60 Hz page: 17 ms apart)
+    fit_s: float = 0.25      # s: the positions the hand's line is fitted through
     v_max: float = 3.0       # m/s: the hand velocity's clamp
     rail_min: float = -1.5   # m: the hand and the handle live on [rail_min, rail_max]
     rail_max: float = 1.5    # m
@@ -61,7 +63,7 @@ class CouplingConfig:
 
     def validate(self) -> None:
         problems = []
-        for k in ("K_c", "B_c", "F_max", "grasp_s", "fade_s", "stale_s", "lead_max_s", "v_max", "key_speed"):
+        for k in ("K_c", "B_c", "F_max", "grasp_s", "fade_s", "stale_s", "lead_max_s", "fit_s", "v_max", "key_speed"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 problems.append(f"{k} = {v!r} must be a number >= 0")
@@ -99,6 +101,7 @@ class HandTick:
     state: str     # HELD, FADING or FREE
     level: float   # the grasp level g(n)
     fresh: bool    # this tick took a hand sample no tick had used before
+    moved: bool = False  # ... and it holds a new position (the pointer latency is measured on these)
 
 
 class Coupling:
@@ -112,34 +115,30 @@ class Coupling:
         self.x_prev = math.nan   # the hand position the last tick used (NaN: none)
         self.v_hand = 0.0
         self.seq_used = -1
-        self.last_sample: HandSample | None = None  # the last new position a tick saw (the velocity's base)
+        self.last_sample: HandSample | None = None  # the last new position a tick saw
         self.t_pos = -math.inf  # its arrival
+        self._track: deque[tuple[float, float]] = deque()  # (page time s, x) of the positions of the last fit_s
+        self._x1 = math.nan  # the fitted position at the newest one's time
         self.state = FREE
         self.events: list[dict] = []
 
     def tick(self, n: int, t: float, hand: HandSample | None, letgo_t: float, X_m: np.ndarray) -> HandTick:
         c = self.cfg
         holding = (hand is not None and t - hand.t <= c.stale_s and hand.t > letgo_t)
-        fresh = hand is not None and hand.seq != self.seq_used
+        fresh = holding and hand is not None and hand.seq != self.seq_used  # a sample this tick uses first
+        moved = False
         if holding:
             assert hand is not None
             if fresh:
                 self.seq_used = hand.seq
-                prev = self.last_sample
-                if prev is None or hand.ts_ms != prev.ts_ms or hand.x != prev.x:  # a new position
-                    self.v_hand = self._velocity(hand)
-                    self.last_sample, self.t_pos = hand, hand.t
-            x1 = self.last_sample.x if self.last_sample is not None else hand.x
-            lead = max(t - self.t_pos, 0.0)
-            if lead > c.lead_max_s:
-                self.v_hand, lead = 0.0, 0.0  # no new position: the hand is at rest
-            self.x_prev = min(max(x1 + self.v_hand * lead, c.rail_min), c.rail_max)
+            moved = self._position(hand, fresh, t)
             self.level = self.level + self.Ts / c.grasp_s
             self.level = 1.0 if self.level > 1.0 - 1e-9 else self.level
             self._say(n, HELD, hand, letgo_t, t)
         else:
             self.v_hand = 0.0  # a hand that let go stands still where it last was
             self.last_sample = None
+            self._track.clear()
             self.level = self.level - self.Ts / c.fade_s
             self.level = 0.0 if self.level < 1e-9 else self.level  # fade_s / Ts steps exactly, not one more
             self._say(n, FADING if self.level > 0 else FREE, hand, letgo_t, t)
@@ -148,17 +147,45 @@ class Coupling:
             return HandTick(0.0, math.nan, FREE, 0.0, fresh)
         F = c.K_c * (self.x_prev - float(X_m[0])) + c.B_c * (self.v_hand - float(X_m[1]))
         F = self.level * min(max(F, -c.F_max), c.F_max)
-        return HandTick(float(F), self.x_prev, self.state, self.level, fresh)
+        return HandTick(float(F), self.x_prev, self.state, self.level, fresh, moved)
 
-    def _velocity(self, hand: HandSample) -> float:
-        """(x_1 - x_0) / (ts_1 - ts_0) from the page's send times, clamped; 0 without a usable pair."""
-        prev = self.last_sample
-        if prev is None or self.state == FREE:
-            return 0.0
-        dt = (hand.ts_ms - prev.ts_ms) * 1e-3
-        if not (math.isfinite(dt) and 0.0 < dt <= 0.25):
-            return 0.0
-        return min(max((hand.x - prev.x) / dt, -self.cfg.v_max), self.cfg.v_max)
+    def _position(self, hand: HandSample, fresh: bool, t: float) -> bool:
+        """x_hand and v_hand at the tick (the dead reckoning of the module docstring); True when the
+        sample holds a new position."""
+        c, prev = self.cfg, self.last_sample
+        moved = fresh and (prev is None or hand.ts_ms != prev.ts_ms or hand.x != prev.x)
+        if moved:
+            ts = hand.ts_ms * 1e-3
+            if self._track and not (math.isfinite(ts) and 0.0 < ts - self._track[-1][0] <= 0.25):
+                self._track.clear()  # a page clock that jumps, or a forged ts: start the fit again
+            if math.isfinite(ts):
+                self._track.append((ts, hand.x))
+                while self._track[0][0] < ts - c.fit_s:
+                    self._track.popleft()
+            self.last_sample, self.t_pos = hand, hand.t
+            self._x1, self.v_hand = self._fit(hand.x)
+        lead = max(t - self.t_pos, 0.0)
+        x1 = self._x1 if self.last_sample is not None else hand.x
+        if lead > c.lead_max_s:  # no new position for a while: the hand is at rest, where it last was
+            self.v_hand, lead, x1 = 0.0, 0.0, self.last_sample.x if self.last_sample is not None else hand.x
+        self.x_prev = min(max(x1 + self.v_hand * lead, c.rail_min), c.rail_max)
+        return moved
+
+    def _fit(self, x_last: float) -> tuple[float, float]:
+        """The least-squares line through the positions of the last fit_s (page times): its value at the
+        newest position's time and its slope (clamped to v_max); (x_last, 0) with fewer than two."""
+        if len(self._track) < 2:
+            return x_last, 0.0
+        ts = np.array([p[0] for p in self._track])
+        xs = np.array([p[1] for p in self._track])
+        dt = ts - ts[-1]
+        dm, xm = dt.mean(), xs.mean()
+        var = float(np.sum((dt - dm) ** 2))
+        if var <= 0.0:
+            return x_last, 0.0
+        b = float(np.sum((dt - dm) * (xs - xm)) / var)
+        a = xm - b * dm
+        return float(a), min(max(b, -self.cfg.v_max), self.cfg.v_max)
 
     def _say(self, n: int, state: str, hand: HandSample | None, letgo_t: float, t: float) -> None:
         """Record the grasp and the let-go as events (state changes only, with the reason)."""
