@@ -395,8 +395,9 @@ class StationConsole:
         self.net_cfg = load_channel_config(getattr(args, "channel_config", None), *scen.channel_delays)
         self.net = {k: NetSetting.of(c).to_dict() for k, c in self.net_cfg.items()}
         self.net_seq = 0
-        token = None if is_loopback(args.console_bind) else secrets.token_urlsafe(16)
         tls = (args.console_cert, args.console_key) if args.console_cert and args.console_key else None
+        # a one-time token of this run whenever the page may be reached from elsewhere (TLS, another bind)
+        token = None if is_loopback(args.console_bind) and tls is None else secrets.token_urlsafe(16)
         hello = {"rail": [self.cfg.rail_min, self.cfg.rail_max], "K_c": self.cfg.K_c, "B_c": self.cfg.B_c,
                  "F_max": self.cfg.F_max, "u_max": scen.limits.u_max_N, "stale_s": self.cfg.stale_s,
                  "fade_s": self.cfg.fade_s, "key_speed": self.cfg.key_speed, "Ts": scen.Ts,

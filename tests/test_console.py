@@ -221,3 +221,40 @@ def test_offline_link_applies_the_changes_at_the_same_step():
     assert [k for k, _ in link.imp.applied] == [50]
     delays = [link._by_k[k][0] - (k - 1) * 0.05 for k in range(1, 100)]
     assert max(delays[:49]) == pytest.approx(0.2) and min(delays[49:]) >= 0.5 - 1e-12
+
+
+def test_the_console_over_tls_with_a_token(tmp_path):
+    """Across machines (docs/console.md): the deployment's certificates (deploy/certs/make-certs.sh) and
+    the run's token. On 127.0.0.1 here (the test sends nothing elsewhere); the same server refuses any
+    address but loopback without TLS and a token (test above)."""
+    import ssl
+    import subprocess
+    from pathlib import Path
+
+    certs = tmp_path / "certs"
+    root = Path(__file__).resolve().parent.parent
+    subprocess.run([str(root / "deploy" / "certs" / "make-certs.sh"), str(certs)], check=True, capture_output=True,
+                   env={"ROLES": "operator", "PATH": "/usr/bin:/bin"}, timeout=60)
+    s = ConsoleServer(CouplingConfig(), HELLO, port=0, token="one-time",
+                      tls=(certs / "operator.pem", certs / "operator-key.pem"))
+    url = s.start()
+    try:
+        assert url.startswith("https://127.0.0.1:") and url.endswith("?token=one-time")
+        ctx = ssl.create_default_context(cafile=str(certs / "ca.pem"))
+        assert "teleopConsole" in urllib.request.urlopen(url, context=ctx, timeout=5).read().decode()
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(url.split("?")[0], context=ctx, timeout=5)
+        with pytest.raises(urllib.error.URLError):  # a client that does not trust the deployment's CA
+            urllib.request.urlopen(url, context=ssl.create_default_context(), timeout=5)
+
+        async def go():
+            ws_url = url.replace("https://", "wss://").replace("/?", "/ws?")
+            async with connect(ws_url, ssl=ctx) as ws:
+                assert (await _recv_type(ws, "hello"))["role"] == "control"
+            with pytest.raises(Exception):  # noqa: B017 - refused at the handshake (403), whatever the exception
+                async with connect(ws_url.split("?")[0], ssl=ctx) as ws:
+                    await ws.recv()
+        asyncio.run(go())
+        assert s.refused["bad_token"] >= 2
+    finally:
+        s.close()

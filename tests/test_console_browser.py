@@ -29,7 +29,7 @@ from test_browser import _ensure_tools, _Lines, _xvfb
 
 ROOT = Path(__file__).resolve().parent.parent
 SHOT = ROOT / "docs" / "figures" / "console.png"
-AMP, PERIOD, DRIVE_S = 0.3, 8.0, 18.0  # the scripted hand: 0.3 m sway, 8 s period, for 18 s
+AMP, PERIOD, DRIVE_S = 0.25, 10.0, 18.0  # the scripted hand: a calm 0.25 m sway, 10 s period, for 18 s
 
 
 def _path(t: float) -> float:
@@ -54,7 +54,7 @@ def _drive(page) -> dict:
         cdp.send("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x_px(_path(t)), "y": y, "button": "left",
                                               "buttons": 1, "timestamp": now})
         i += 1
-        if not slid and t > DRIVE_S / 2:  # the ms delay from 1 s down to 0.5 s (within h: no sample late)
+        if not slid and t > DRIVE_S / 2:  # the ms delay from 0.9 s down to 0.5 s (within h: no sample late)
             page.eval_on_selector("#net-ms-delay_s", "e => { e.value = '0.5'; e.dispatchEvent(new Event('change')) }")
             slid = True
         if i % 8 == 0:
@@ -71,10 +71,15 @@ def test_a_person_drives_the_master_from_the_page(tmp_path: Path) -> None:
 
     out = tmp_path / "run"
     name = f"console{os.getpid()}"
+    # the network 0.9 s each way under the 1 s playout: 150 ms of slack, so a browser drawing in software
+    # on two busy cores cannot make a sample late (a late sample is a fault the offline replay cannot know)
+    net = tmp_path / "net.toml"
+    net.write_text("[ms]\ndelay_s = 0.9\n[sm]\ndelay_s = 0.9\n")
     with _xvfb() as display:
         env = dict(os.environ, DISPLAY=display, PYTHONUNBUFFERED="1")
         p = subprocess.Popen([sys.executable, "-m", "teleop.shared.cli", "run", "--scenario", "paper-1", "--console",
-                              "--console-port", "0", "--out", str(out), "--quiet", "--name", name],
+                              "--console-port", "0", "--out", str(out), "--quiet", "--name", name,
+                              "--channel-config", str(net)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         err = _Lines(p.stderr)
         try:
@@ -149,6 +154,7 @@ def _check_results(out: Path, drive: dict) -> None:
         assert abs(x["px"] - x["px_expected"]) < 1.0, x
     # the slider's change reached the channel, applied from a stated step, and is in the events
     assert [(c["dir"], c["setting"]["delay_s"]) for c in ch["changes"]] == [("ms", 0.5)]
+    assert summary["ms"]["late"] == 0 and summary["sm"]["late"] == 0
     kinds = [e["kind"] for e in summary["events"]]
     assert "net_request" in kinds and "net_change" in kinds and "hand_grasp" in kinds and "hand_letgo" in kinds
     # closing the page: F_h 0 within fade_s + Ts of the close (+ 0.1 s for the close to be seen)

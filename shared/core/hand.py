@@ -166,9 +166,13 @@ class Coupling:
             self._x1, self.v_hand = self._fit(hand.x)
         lead = max(t - self.t_pos, 0.0)
         x1 = self._x1 if self.last_sample is not None else hand.x
-        if lead > c.lead_max_s:  # no new position for a while: the hand is at rest, where it last was
-            self.v_hand, lead, x1 = 0.0, 0.0, self.last_sample.x if self.last_sample is not None else hand.x
-        self.x_prev = min(max(x1 + self.v_hand * lead, c.rail_min), c.rail_max)
+        x = x1 + self.v_hand * min(lead, c.lead_max_s)
+        if lead > c.lead_max_s:  # no new position for a while: the hand comes to rest where it last was,
+            # over another lead_max_s (a snap back would be a force step of K_c v lead_max_s)
+            rest = self.last_sample.x if self.last_sample is not None else hand.x
+            x += (rest - x) * min(1.0, (lead - c.lead_max_s) / c.lead_max_s)
+            self.v_hand = 0.0 if lead >= 2 * c.lead_max_s else self.v_hand
+        self.x_prev = min(max(x, c.rail_min), c.rail_max)
         return moved
 
     def _fit(self, x_last: float) -> tuple[float, float]:
