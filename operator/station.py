@@ -101,6 +101,8 @@ class OperatorRun(RoleRun):
         node.start_d_sm = self.d  # when leading: the slave conceals with the playout delay actually used here
         self.peers = ("slave",) if args.direct else ("slave", "channel")
         self.console = _open_console(self) if args.console else None
+        if self.console is not None and not args.direct:
+            node.start_netctl = "operator"  # leading: this console may change the network live
         self.stopped_by_person = False
 
     def wait(self) -> Start | None:

@@ -572,22 +572,11 @@ class _Run:
         port = self.a.port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.roles = ["slave", "operator"] + ([] if self.a.no_channel else ["channel"])
-        # One BLAS thread per process: the loops' products are small, and on a loaded 2-core machine an
-        # OpenBLAS thread pool once made a 252 x 1500 product take 8 ms instead of 0.3 ms (docs/one-khz.md).
-        blas = {k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-        self.env = dict(os.environ, PYTHONUNBUFFERED="1", **blas)
-        self.env.pop(ENV_KEY, None)
-        if self.auth is not None:
-            self.env[ENV_KEY] = self.auth.to_env()
+        self.env = self._child_env()
         self.viewer = None
         self.monitor: _Child | None = None
         self.rerun_url = self._viewer_sink()
-        self.a.viewer_web_url = self.viewer.web_url if self.viewer is not None else None  # the console links it
-        console = getattr(self.a, "console", False)
-        # the leader lets the console's operator change the network live (docs/console.md)
-        self.netctl = "operator" if console and not self.a.no_channel else None
-        self.person_stopped = False
-        self.console_url: str | None = None
+        self._plan_console()
         info = self.run_info()
         (self.out / "attach.json").write_text(json.dumps(info, indent=2) + "\n")
         print(f"teleop run: session {self.name} on router {self.endpoint}, "
@@ -633,6 +622,24 @@ class _Run:
             if sys.stderr.isatty():
                 print(file=sys.stderr)
         return self._finish()
+
+    def _child_env(self) -> dict[str, str]:
+        # One BLAS thread per process: the loops' products are small, and on a loaded 2-core machine an
+        # OpenBLAS thread pool once made a 252 x 1500 product take 8 ms instead of 0.3 ms (docs/one-khz.md).
+        blas = {k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **blas)
+        env.pop(ENV_KEY, None)
+        if self.auth is not None:
+            env[ENV_KEY] = self.auth.to_env()
+        return env
+
+    def _plan_console(self) -> None:
+        """--console: the page links the web viewer; the leader lets the console's operator change the
+        network live (docs/console.md)."""
+        self.a.viewer_web_url = self.viewer.web_url if self.viewer is not None else None
+        self.netctl = "operator" if getattr(self.a, "console", False) and not self.a.no_channel else None
+        self.person_stopped = False
+        self.console_url: str | None = None
 
     def _announce_console(self) -> None:
         """Print the console's URL once the operator has written it (parts/console.json)."""

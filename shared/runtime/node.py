@@ -185,6 +185,7 @@ class Node:
         # the start's epoch in this host's clock (the slave sets one that uses its offset estimate)
         self.local_epoch: Callable[[float, str], float] = lambda epoch, leader: epoch
         self.start_d_sm: int | None = None  # a leading operator puts its playout delay in the start
+        self.start_netctl: str | None = None  # ... and names itself for live network changes (its console)
         self.telem: TelemetryPublisher | None = None
         self._ckpt: _CheckpointWriter | None = None
         self.session = open_session(SessionOptions.from_args(args), role,
@@ -341,7 +342,8 @@ class Node:
                         before_start()
                         before_start = None
                     publish_start(self.session, self.keys, self.scen.steps, leader=self.role,
-                                  nonce=self._nonce, auth=self.auth, d_sm=self.start_d_sm)
+                                  nonce=self._nonce, auth=self.auth, d_sm=self.start_d_sm,
+                                  netctl=self.start_netctl)
                 if self._start_ev.wait(0.2):
                     if self.args.lead and self._start is not None and self._start.leader == self.role:
                         self.announce_start(self._start)
@@ -561,7 +563,7 @@ class Node:
             while not done.wait(every_s):
                 try:
                     publish_start(self.session, self.keys, start.steps, start.leader, epoch=start.epoch,
-                                  nonce=start.nonce, auth=self.auth, d_sm=start.d_sm)
+                                  nonce=start.nonce, auth=self.auth, d_sm=start.d_sm, netctl=start.netctl)
                 except Exception:  # noqa: BLE001 - the session is closing
                     return
 
