@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from teleop.shared.core.delay_manager import LOWER, RAISE, DelayManager, DelayManagerConfig, switch_lead
 
 TS = 0.05
@@ -47,7 +46,7 @@ def test_step_up_raises_within_a_stated_time():
     """0.1 s -> 0.8 s at sample 200 (t = 10 s): the first 0.8 s sample arrives at 10.75 s; h is raised
     to cover 0.8 s + margin (d_req = 16, +1 headroom) by the third of them: within 3 periods (0.15 s)."""
     delays = [0.1] * 200 + [0.8] * 400
-    dm, props = run(delays, d0=2)
+    _dm, props = run(delays, d0=2)
     n_first = math.ceil((200 * TS + 0.8) / TS - 1e-9)  # k = 201, sent at 10 s
     (n, p), *rest = props
     assert p.kind == RAISE and p.d_old == 2 and p.d_new == 17
@@ -68,7 +67,7 @@ def test_slow_decay_down_with_hysteresis():
     """0.8 s -> 0.1 s: h comes down once, after the histogram forgets (ln 0.03 / ln 0.9 = 33 intervals =
     16.6 s) and the lower target holds for down_hold_s (2 s); never before 15 s, never twice."""
     delays = [0.8] * 200 + [0.1] * 800
-    dm, props = run(delays, d0=17)
+    _dm, props = run(delays, d0=17)
     assert len(props) == 1
     n, p = props[0]
     assert p.kind == LOWER and p.d_old == 17 and p.d_new == 3  # d_req(0.1) = 2, +1 headroom

@@ -102,7 +102,7 @@ class DelayManager:
         self.d_min, self.d_max = round(cfg.h_min / Ts), round(cfg.h_max / Ts)
         self.d = min(max(int(d0), self.d_min), self.d_max)
         self.steps_per_interval = max(1, round(cfg.interval_s / Ts))
-        nb = int(math.ceil((cfg.h_max + Ts + 10 * cfg.interval_s) / cfg.bucket_s)) + 1
+        nb = math.ceil((cfg.h_max + Ts + 10 * cfg.interval_s) / cfg.bucket_s) + 1
         self.hist = np.zeros(nb)
         self.hist[min(nb - 1, self._bucket(self.d * Ts))] = 1.0  # the prior: the starting h
         self._n0: int | None = None
@@ -120,7 +120,7 @@ class DelayManager:
         return max(0, math.ceil((delay + self.cfg.margin_s) / self.Ts - 1.0 - 1e-9))
 
     def _bucket(self, delay: float) -> int:
-        return max(0, int(math.floor(delay / self.cfg.bucket_s)))
+        return max(0, math.floor(delay / self.cfg.bucket_s))
 
     def quantile_delay(self) -> float:
         """The `quantile` of the histogram of per-interval maxima (upper edge of its bucket)."""
