@@ -3,6 +3,7 @@ period Ts = 50 ms, the delay of the sample of state k arriving at tick ceil(((k 
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -12,8 +13,9 @@ TS = 0.05
 
 
 def run(delays: list[float], d0: int, cfg: DelayManagerConfig | None = None, accept: bool = True):
-    """Feed the delays (one per sample k = 1, 2, ...) in arrival order at their ticks; accept every
-    proposal at once. Returns the manager and the list of (tick, proposal)."""
+    """Feed the delays (one per sample k = 1, 2, ...) in arrival order at their ticks, with the switch
+    lead of equal delays both ways (switch_lead(d)); accept every proposal at once. Returns the manager
+    and the list of (tick, proposal)."""
     cfg = cfg or DelayManagerConfig(h_min=0.05, h_max=2.0)
     dm = DelayManager(cfg, TS, d0)
     arrive: dict[int, list[float]] = {}
@@ -21,7 +23,7 @@ def run(delays: list[float], d0: int, cfg: DelayManagerConfig | None = None, acc
         arrive.setdefault(math.ceil(((k - 1) * TS + D) / TS - 1e-9), []).append(D)
     out = []
     for n in range(max(arrive) + 1):
-        dm.feed(n, arrive.get(n, []))
+        dm.feed(n, arrive.get(n, []), switch_lead(dm.d, 0.01, TS))
         p = dm.propose(n)
         if p is not None:
             out.append((n, p))
@@ -64,15 +66,16 @@ def test_single_outlier_does_not_move_h():
 
 
 def test_slow_decay_down_with_hysteresis():
-    """0.8 s -> 0.1 s: h comes down once, after the histogram forgets (ln 0.03 / ln 0.9 = 33 intervals =
-    16.6 s) and the lower target holds for down_hold_s (2 s); never before 15 s, never twice."""
+    """0.8 s -> 0.1 s: h comes down once, to d_req(0.1) = 2, after the histogram forgets the high
+    maxima (their weight 0.7^m < 1 - 0.97: m = 10 intervals = 5 s) and the lower target has held for
+    down_hold_s (1 s): 6 s after the step, plus up to an interval of alignment; never twice."""
     delays = [0.8] * 200 + [0.1] * 800
     _dm, props = run(delays, d0=17)
     assert len(props) == 1
     n, p = props[0]
-    assert p.kind == LOWER and p.d_old == 17 and p.d_new == 3  # d_req(0.1) = 2, +1 headroom
+    assert p.kind == LOWER and p.d_old == 17 and p.d_new == 2
     t_step = 200 * TS
-    assert 15.0 <= n * TS - t_step <= 21.0
+    assert 6.0 <= n * TS - t_step <= 7.5
 
 
 def test_clamped_to_h_max_and_h_min():
@@ -84,13 +87,21 @@ def test_clamped_to_h_max_and_h_min():
 
 
 def test_ramp_raises_a_few_times_and_covers_it():
-    # 0.2 s -> 1.5 s over 20 s (400 samples), then flat: every raise covers the delays of its time
+    """0.2 s -> 1.5 s over 20 s (400 samples), then flat: raises only while it rises, each ahead of the
+    delay (projected by its slope over the switch lead), then, flat, one lowering onto d_req(1.5) = 30."""
     delays = [0.2 + 1.3 * min(1.0, k / 400) for k in range(600)]
-    _, props = run(delays, d0=4)
-    assert all(p.kind == RAISE for _, p in props)
-    ds = [p.d_new for _, p in props]
+    dm, props = run(delays, d0=4)
+    rising = [(n, p) for n, p in props if n * TS <= 400 * TS + 1.5 + 1.0]
+    assert all(p.kind == RAISE for _, p in rising)
+    ds = [p.d_new for _, p in rising]
     assert ds == sorted(ds) and ds[-1] >= 30
-    assert 5 <= len(props) <= 26  # one change per 1-4 periods of rise, not one per sample
+    assert 5 <= len(rising) <= 15  # a change per 2-5 periods of rise, not one per sample
+    # every raise covers the delays that arrive until the next change (the run's own late count)
+    for (n0, p), (n1, _) in itertools.pairwise(rising):
+        arriving = [D for k, D in enumerate(delays, start=1) if n0 <= ((k - 1) * TS + D) / TS < n1]
+        assert max(arriving) <= (p.d_new + 1) * TS - 0.01 + 1e-9
+    assert [(p.kind, p.d_new) for _, p in props[len(rising):]] == [(LOWER, 30)]
+    assert dm.d == 30
 
 
 def test_refuses_bad_parameters_with_what_to_change():

@@ -12,15 +12,21 @@ playout) and proposes a new d in whole periods, clamped to [d_min, d_max]:
 * **Required d for a delay D.** The sample of state k is created at (k - 1) Ts and taken at tick
   k + d, so it is on time when D + transport <= (d + 1) Ts: d_req(D) = ceil((D + margin) / Ts) - 1,
   margin = the transport and the clock bound (`margin_s`).
-* **Raise quickly.** A delay past h now costs concealed samples and holds: as soon as `confirm`
-  samples of the current or the previous interval need more than d, d is raised to d_req of the
-  largest recent delay (and never below the quantile's d), plus `up_headroom` periods. A single
-  outlier (fewer than `confirm` samples) never raises h, and its interval only weighs 1 - forget in
-  the histogram.
-* **Lower slowly, with hysteresis.** d is lowered to the quantile's d (+ headroom) only when that is
+* **Raise quickly, ahead of a rising delay.** A delay past h now costs concealed samples and holds,
+  and a change takes effect only `lead` periods after it is proposed (the switch tick is agreed with
+  the other end, adaptive.py), and the next one no sooner than `lead` periods after that. So each
+  delay D is judged as it will be at the switch, D + slope x lead Ts, with slope = the smaller of
+  the last two differences of the per-interval *minima*, per second, if > 0 (a ramp gives its rate
+  1.5 s after it starts; a step rises in one interval only, and outliers do not move minima: neither
+  is extrapolated), plus `guard_s`. As soon as `confirm` samples of the current or the previous interval need more
+  than d so judged, d is raised to d_req of the largest recent delay projected over 2 lead (until
+  the next change can take effect), never below the quantile's d, plus `up_headroom` periods. A
+  single outlier (fewer than `confirm` samples) never raises h, and its interval only weighs
+  1 - forget in the histogram.
+* **Lower slowly, with hysteresis.** d is lowered to the quantile's d only when that is
   at least `down_hysteresis` periods below the current d for `down_hold_s` without a break: the
   histogram must first forget the high delays (with forget f and quantile q, ln(1 - q) / ln(f)
-  intervals after a step down: 33 intervals = 16.6 s at the defaults).
+  intervals after a step down: 10 intervals = 5 s at the defaults), and never while the slope is > 0.
 
 Time is the receiver's tick index n (an explicit argument): the manager is fed the delays of the
 samples that arrived by tick n, then asked at tick n. No clock, no threads.
@@ -44,18 +50,19 @@ class DelayManagerConfig:
     h_min: float = 0.05            # s: smallest playout delay proposed
     h_max: float = 2.0             # s: largest playout delay proposed
     quantile: float = 0.97         # of the per-interval maximum delay
-    forget: float = 0.9            # histogram forgetting per interval (NetEQ: 0.983 per 0.5 s)
+    forget: float = 0.7            # histogram forgetting per interval (NetEQ: 0.983 per 0.5 s)
     interval_s: float = 0.5        # s: one histogram entry (the interval's largest delay) per interval
     bucket_s: float = 0.01         # s: histogram resolution
     margin_s: float = 0.01         # s: transport and clock bound added to a delay
     confirm: int = 3               # samples needing more than d, within two intervals, that raise d
     up_headroom: int = 1           # periods added on a raise (so a slowly rising delay raises less often)
+    guard_s: float = 0.02          # s: a delay this close to what h covers already counts as needing more
     down_hysteresis: int = 2       # periods the quantile's d must lie below d to lower it
-    down_hold_s: float = 2.0       # s: ... without a break
+    down_hold_s: float = 1.0       # s: ... without a break
 
     def validate(self, Ts: float) -> None:
         problems = []
-        for name in ("h_min", "h_max", "interval_s", "bucket_s", "down_hold_s"):
+        for name in ("h_min", "h_max", "interval_s", "bucket_s", "down_hold_s", "guard_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 problems.append(f"{name} = {v!r} must be a number >= 0 (s)")
@@ -106,9 +113,12 @@ class DelayManager:
         self.hist = np.zeros(nb)
         self.hist[min(nb - 1, self._bucket(self.d * Ts))] = 1.0  # the prior: the starting h
         self._n0: int | None = None
-        self._cur_max = -math.inf
+        self._cur_max = self._cur_proj = -math.inf  # this interval's largest delay, and projected
+        self._cur_min = math.inf
         self._over = deque([0, 0], maxlen=2)   # samples needing more than d: previous, current interval
         self._recent_max = deque([-math.inf, -math.inf], maxlen=2)
+        self._minima: deque[float] = deque(maxlen=3)  # the last per-interval minima (intervals with samples)
+        self.slope = 0.0  # s of delay per s, >= 0 (the rise of a ramp)
         self._low_since: int | None = None
         self.intervals = 0
         self.samples = 0
@@ -137,8 +147,9 @@ class DelayManager:
 
     # --- input ---------------------------------------------------------------------------------------
 
-    def feed(self, n: int, delays: list[float] | tuple[float, ...]) -> None:
-        """The delays of the samples that arrived since the previous call, by tick n (in arrival order)."""
+    def feed(self, n: int, delays: list[float] | tuple[float, ...], lead: int = 0) -> None:
+        """The delays of the samples that arrived since the previous call, by tick n (in arrival order);
+        lead: periods from a proposal now to its switch tick (each delay is judged as projected to then)."""
         if self._n0 is None:
             self._n0 = n
         while n - self._n0 >= self.steps_per_interval:
@@ -150,7 +161,9 @@ class DelayManager:
                 continue
             self.samples += 1
             self._cur_max = max(self._cur_max, x)
-            if self.d_req(x) > self.d:
+            self._cur_min = min(self._cur_min, x)
+            self._cur_proj = max(self._cur_proj, x + 2 * self.slope * lead * self.Ts)
+            if self.d_req(x + self.slope * lead * self.Ts + self.cfg.guard_s) > self.d:
                 self._over[-1] += 1
 
     def _close_interval(self) -> None:
@@ -158,8 +171,13 @@ class DelayManager:
         if math.isfinite(self._cur_max):  # an interval without samples (an outage) adds nothing
             self.hist *= f
             self.hist[min(self.hist.size - 1, self._bucket(self._cur_max))] += 1.0 - f
-        self._recent_max.append(self._cur_max)
-        self._cur_max = -math.inf
+            self._minima.append(self._cur_min)
+            if len(self._minima) == self._minima.maxlen:
+                m = list(self._minima)
+                self.slope = max(0.0, float(np.min(np.diff(m))) / self.cfg.interval_s)
+        self._recent_max.append(self._cur_proj)
+        self._cur_max = self._cur_proj = -math.inf
+        self._cur_min = math.inf
         self._over.append(0)
         self.intervals += 1
 
@@ -169,15 +187,15 @@ class DelayManager:
         """A change of d, or None. Does not change d itself: accept() does, at the agreed switch."""
         c, dq = self.cfg, self.d_quantile()
         if sum(self._over) >= c.confirm:
-            worst = max(self._cur_max, *self._recent_max)
+            worst = max(self._cur_proj, *self._recent_max)
             d_new = self._clamp(max(self.d_req(worst), dq) + c.up_headroom)
             if d_new > self.d:
                 self._low_since = None
                 return Proposal(self.d, d_new, RAISE,
                                 f"{sum(self._over)} samples in the last {2 * c.interval_s:g} s needed more than "
                                 f"h = {self.d * self.Ts:.3g} s (largest delay {worst:.3f} s)")
-        target = self._clamp(dq + c.up_headroom)
-        if target <= self.d - c.down_hysteresis:
+        target = self._clamp(dq)
+        if target <= self.d - c.down_hysteresis and self.slope == 0.0:  # never while the delay rises
             if self._low_since is None:
                 self._low_since = n
             if (n - self._low_since) * self.Ts >= c.down_hold_s:

@@ -27,6 +27,7 @@ class ImpairedLink:
         self.d, self.Ts = d, Ts
         self._by_k: dict[int, tuple[float, np.ndarray]] = {}  # earliest arrival of each k
         self._late: list[tuple[float, int]] = []  # (arrival, k) of samples whose tick has passed
+        self._arrivals: list[tuple[float, int, float]] = []  # (arrival, k, delay) not yet drained
         self.last_taken = 0
         self.sent = self.taken = self.missing = self.late = 0
 
@@ -36,11 +37,22 @@ class ImpairedLink:
         times = self.imp.process(k, t_send, t_send)
         if times:
             self._by_k[k] = (min(times), np.asarray(vec, float).copy())
+            heapq.heappush(self._arrivals, (min(times), k, min(times) - t_send))
 
-    def get(self, k: int) -> tuple[np.ndarray | None, int]:
+    def drain_delays(self, t: float) -> list[float]:
+        """The one-way delays of the samples (first copies) that arrived by receiver time t and were
+        not drained before, in arrival order: what the receiver's playout measures (the delay manager's input)."""
+        out = []
+        while self._arrivals and self._arrivals[0][0] <= t + 1e-12:
+            out.append(heapq.heappop(self._arrivals)[2])
+        return out
+
+    def get(self, k: int, t_tick: float | None = None) -> tuple[np.ndarray | None, int]:
         """(the sample of state k if it is there at its tick, else None; late arrivals since the
-        last call: samples that arrived after their own tick, by now)."""
-        t_tick = (k + self.d) * self.Ts
+        last call: samples that arrived after their own tick, by now). t_tick: the receiver's tick
+        (default: tick k + d, the constant playout)."""
+        if t_tick is None:
+            t_tick = (k + self.d) * self.Ts
         for kk in range(self.last_taken + 1, k):  # skipped ticks: gone
             self._expire(kk)
         self.last_taken = max(self.last_taken, k)

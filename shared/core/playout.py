@@ -440,3 +440,62 @@ class Mailbox(Generic[S]):
             "delay": self.delays.summary(defer),
             "slack": self.slacks.summary(defer),
         }
+
+
+RETIME_MODES = ("stepwise", "at-once")
+
+
+class Retimer:
+    """The k a consumer takes at tick n when its playout delay d changes on an agreed tick (issue 22).
+
+    Before the switch tick k = n - d_old. From it on, d moves to d_new, either at once or one period
+    per tick ("stepwise"). A larger d means the k to take goes back or stays: the consumer then
+    *repeats* the last take (the slave waits: it is handed the same reference again, nothing is
+    extrapolated) until n - d passes it. A smaller d jumps k forward: the steps in between are
+    skipped (the mailbox discards their samples). at(n) -> (k, repeat, d): the k to take (the one
+    taken before, when repeat), and the d in force at n, which the controller is designed for.
+    Stepwise, d is always the age n - k of the sample handed over; at once, a repeat hands a sample
+    younger than d (the design predicts beyond the present for those ticks)."""
+
+    def __init__(self, d0: int, mode: str = "stepwise", lower_every: int = 1):
+        """lower_every: stepwise, a smaller d moves one period every this many ticks (a larger one:
+        every tick, which is the slave waiting one period per tick)."""
+        if mode not in RETIME_MODES:
+            raise ValueError(f"retime = {mode!r}: use one of {', '.join(RETIME_MODES)}")
+        if isinstance(lower_every, bool) or not isinstance(lower_every, int) or lower_every < 1:
+            raise ValueError(f"lower_every = {lower_every!r} must be an integer >= 1 (ticks)")
+        self.d = self.target = int(d0)
+        self.mode = mode
+        self.lower_every = lower_every
+        self._moved_at: int | None = None
+        self.n_switch: int | None = None
+        self.last_k: int | None = None
+        self.repeats = self.skips = 0
+
+    def schedule(self, n_switch: int, d_new: int) -> None:
+        """From tick n_switch on, move d to d_new."""
+        self.n_switch, self.target = int(n_switch), int(d_new)
+
+    @property
+    def pending(self) -> bool:
+        return self.n_switch is not None
+
+    def at(self, n: int) -> tuple[int, bool, int]:
+        if self.n_switch is not None and n >= self.n_switch:
+            if self.mode == "at-once":
+                self.d = self.target
+            elif self.target > self.d:
+                self.d += 1
+            elif self.target < self.d and (self._moved_at is None or n - self._moved_at >= self.lower_every):
+                self.d -= 1
+                self._moved_at = n
+            if self.d == self.target:
+                self.n_switch = self._moved_at = None
+        k = n - self.d
+        if self.last_k is not None and k <= self.last_k:
+            self.repeats += 1
+            return self.last_k, True, self.d
+        if self.last_k is not None and k > self.last_k + 1:
+            self.skips += k - self.last_k - 1
+        self.last_k = k
+        return k, False, self.d

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from .adaptive import PlayoutConfig
 from .dgpc import ActuatorLimits, DGPCConfig
 from .force_predict import ForcePredictorConfig
 from .forces import ForceProfile
@@ -49,6 +50,7 @@ class Scenario:
     operator: OperatorConfig = field(default_factory=OperatorConfig)  # force profile or an arm on a motion
     # per-controller overrides, {name: {key: value}} (TOML [controller_params.NAME]); each scheme checks its own
     controller_params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    playout: PlayoutConfig = field(default_factory=PlayoutConfig)  # [playout]: h constant or "auto" (issue 22)
 
     @property
     def Ts(self) -> float:
@@ -67,7 +69,38 @@ class Scenario:
         margin. The playout still releases at delay_ms / delay_sm, so the loop is the same."""
         return self.delay_ms - self.transport_margin, self.delay_sm - self.transport_margin
 
+    def playout_d(self, direction: str) -> int:
+        """The playout delay (periods) a direction starts with: [playout] h when a number, else the
+        scenario's delay_ms / delay_sm (with "auto": clamped to [h_min, h_max])."""
+        h = self.delay_ms if direction == "ms" else self.delay_sm
+        p = self.playout
+        if p.auto:
+            h = min(max(h, p.h_min), p.h_max)
+        elif p.h is not None:
+            h = float(p.h)
+        return self.samples(h)
+
+    def _check_auto(self) -> list[str]:
+        """What "auto" needs: the DGPC's slave half (the one that switches design), its history rebuilt."""
+        if not self.playout.auto:
+            return []
+        problems = []
+        if self.controller != "dgpc":
+            problems.append(f'[playout] h = "auto" switches the DGPC\'s design only; controller = '
+                            f'{self.controller!r} runs with a constant h: give [playout] h a number or use dgpc')
+        if self.dgpc.placement != "slave":
+            problems.append('[playout] h = "auto" needs dgpc.placement = "slave"')
+        if not self.supervisor.enabled:
+            problems.append('[playout] h = "auto" needs the supervisor enabled (the master history rebuilt)')
+        if self.force_predictor.enabled:
+            problems.append('[playout] h = "auto" does not carry the force predictor across a switch: disable '
+                            "[force_predictor] or give h a number")
+        if self.playout.h_min < self.Ts:
+            problems.append(f"[playout] h_min = {self.playout.h_min} must be >= Ts = {self.Ts} (d >= 1)")
+        return problems
+
     def validate(self) -> None:
+        self.playout.validate(self.Ts)
         self.dgpc.validate()
         self.plant.validate()
         self.model.validate()
@@ -81,6 +114,7 @@ class Scenario:
             v = getattr(self, name)
             if v < 0 or abs(v / self.Ts - round(v / self.Ts)) > 1e-9:
                 problems.append(f"{name} = {v} s must be a non-negative multiple of Ts = {self.Ts} s")
+        problems += self._check_auto()
         m = self.transport_margin
         if not (m >= 0 and m <= min(self.delay_ms, self.delay_sm)):
             problems.append(f"transport_margin = {m} s must be between 0 and min(delay_ms, delay_sm) = "
@@ -160,7 +194,7 @@ def builtin() -> dict[str, Scenario]:
 
 
 _TOP = {"name", "description", "duration", "delay_ms", "delay_sm", "transport_margin", "controller", "base", "dgpc", "plant",
-        "model", "force", "pd", "limits", "supervisor", "force_predictor", "operator", "controller_params"}
+        "model", "force", "pd", "limits", "supervisor", "force_predictor", "operator", "controller_params", "playout"}
 
 
 def _type_name(tp: Any) -> str:
@@ -279,6 +313,8 @@ def _tables(scen: Scenario, data: dict[str, Any], path: Path) -> Scenario:
             raise ValueError(f"scenario file {path}: [controller_params.NAME] tables only (e.g. "
                              "[controller_params.wave] b = 2.0)")
         scen = replace(scen, controller_params={k: dict(v) for k, v in cp.items()})
+    if "playout" in data:
+        scen = replace(scen, playout=PlayoutConfig.from_table(data["playout"]))
     if "plant" in data:
         scen = replace(scen, plant=_plant(data["plant"], "plant", scen.plant))
     if "model" in data:

@@ -68,7 +68,22 @@ def make_controller(scen: Scenario, limits: ActuatorLimits | None = None) -> Sla
     return controller_spec(scen).make_slave(scen, limits)
 
 
-def make_slave_side(scen: Scenario, d: int, d_sm: int, limits: ActuatorLimits | None = None) -> SlaveSide:
+def make_adaptive_controller(scen: Scenario, limits: ActuatorLimits | None = None, clock=None):
+    """[playout] h = "auto": the DGPC designed for every d in [h_min, h_max] / Ts, starting at the
+    scenario's m->s playout delay (controllers/dgpc_ctl.AdaptiveDGPC). clock: times the designs."""
+    from .controllers.dgpc_ctl import AdaptiveDGPC, adaptive_designs
+
+    p = scen.playout
+    designs, ms = adaptive_designs(scen, range(scen.samples(p.h_min), scen.samples(p.h_max) + 1), clock)
+    return AdaptiveDGPC(designs, scen.playout_d("ms"), scen.limits if limits is None else limits, ms)
+
+
+def make_slave_side(scen: Scenario, d: int, d_sm: int, limits: ActuatorLimits | None = None,
+                    clock=None) -> SlaveSide:
+    if scen.playout.auto:
+        side = SlaveSide(make_adaptive_controller(scen, limits, clock), scen.model, scen.Ts, d, d_sm, scen.supervisor)
+        side.retime(d, d_sm, reserve=2 * scen.samples(scen.playout.h_max) + 2)
+        return side
     return SlaveSide(make_controller(scen, limits), scen.model, scen.Ts, d, d_sm, scen.supervisor)
 
 
@@ -87,8 +102,18 @@ class Loop:
     def __init__(self, scen: Scenario, links: dict | None = None, limits: ActuatorLimits | None = None):
         scen.validate()
         self.scen = scen
-        self.d_ms = scen.samples(scen.delay_ms)
-        self.d_sm = scen.samples(scen.delay_sm)
+        self.d_ms = scen.playout_d("ms")
+        self.d_sm = scen.playout_d("sm")
+        self.adaptive = None  # [playout] h = "auto": {"ms": adaptive.Direction, "sm": ...}
+        if scen.playout.auto:
+            if links is None:
+                raise ValueError(f"scenario {scen.name!r}: [playout] h = \"auto\" needs a channel (--channel-config): "
+                                 "with constant delay lines there is nothing to adapt to")
+            from .adaptive import Direction
+
+            self.adaptive = {k: Direction(k, scen.playout, scen.Ts, d) for k, d in (("ms", self.d_ms),
+                                                                                    ("sm", self.d_sm))}
+            self._last = {"ms": None, "sm": None}
         self.master = MasterStation(scen.plant, scen.Ts)
         self.slave = SlavePlant(scen.plant, scen.Ts)
         self.side = make_slave_side(scen, self.d_ms, self.d_sm, limits)
@@ -105,10 +130,41 @@ class Loop:
         self.last_slave = None
         self.last_op = None
 
+    def _adaptive_takes(self, n: int) -> tuple:
+        """[playout] h = "auto" at tick n: each end's delay manager sees the delays that arrived by
+        now and may propose a change (switch tick named ahead, adaptive.Direction); each direction's
+        re-timed take (a repeat hands the previous take again); a completed change re-designs the
+        slave's DGPC and is an event of the proposing end."""
+        A, t = self.adaptive, n * self.scen.Ts
+        for name, back in (("ms", "sm"), ("sm", "ms")):
+            A[name].observe(n, self.links[name].drain_delays(t), A[back].d)
+        out = []
+        for name, width in (("ms", self.ms_width), ("sm", self.ss_width)):
+            k, repeat, _d, done = A[name].take_index(n)
+            if repeat:
+                got = (self._last[name], 0)
+            else:
+                got = self.links[name].get(k, t) if k > 0 else (np.zeros(width), 0)
+                self._last[name] = got[0]
+            if done is not None:
+                from .adaptive import change_event
+
+                (self.side if name == "ms" else self.op).sup.events.append(change_event(done, n, self.scen.Ts))
+            out.append((got[0], got[1], repeat))
+        d_ms, d_sm = A["ms"].d, A["sm"].d
+        if (d_ms, d_sm) != (self.side.d, self.side.d_sm):
+            self.ctrl.set_d(d_ms)
+            self.side.retime(d_ms, d_sm)
+        self.d_ms, self.d_sm = d_ms, d_sm
+        return out
+
     def step(self, F_h: float) -> tuple[StepOut, float, float]:
         n = self.n
         F_e = self.slave.F_e
-        if self.links is None:
+        rep_ms = False
+        if self.adaptive is not None:
+            (ms, late_ms, rep_ms), (ss, late_sm, _) = self._adaptive_takes(n)
+        elif self.links is None:
             ms, late_ms = self.ms_reg[self.d_ms], 0
             ss, late_sm = self.ss_reg[self.d_sm], 0
         else:
@@ -117,7 +173,8 @@ class Loop:
             ms, late_ms = self.links["ms"].get(k) if k > 0 else (np.zeros(self.ms_width), 0)
             k = n - self.d_sm
             ss, late_sm = self.links["sm"].get(k) if k > 0 else (np.zeros(self.ss_width), 0)
-        sl = self.side.tick(n, ms, self.slave.X, F_e, self.ss_reg[self.d_sm + self.d_ms], late=late_ms)
+        ss_old = self.ss_reg[self.d_sm + self.d_ms] if self.adaptive is None else None
+        sl = self.side.tick(n, ms, self.slave.X, F_e, ss_old, late=late_ms, repeat=rep_ms)
         opt = self.op.tick(n, ss, late=late_sm, X_m=self.master.X, F_h=F_h)
         F_e_felt = opt.F_e_felt
         self.master.step(F_h, F_e_felt)
@@ -297,6 +354,21 @@ class SimResult:
     links: dict | None = None
 
 
+def adaptive_nominals(scen: Scenario) -> list[Scenario]:
+    """The scenarios whose nominal loop the start-up check probes: the scenario itself, or with
+    [playout] h = "auto" one per d of [h_min, h_max] (design h = both delays = d Ts, constant)."""
+    from dataclasses import replace
+
+    from .adaptive import PlayoutConfig
+
+    if not scen.playout.auto:
+        return [scen]
+    Ts, p = scen.Ts, scen.playout
+    return [replace(scen, playout=PlayoutConfig(), dgpc=replace(scen.dgpc, h=d * Ts), delay_ms=d * Ts,
+                    delay_sm=d * Ts, transport_margin=0.0)
+            for d in range(scen.samples(p.h_min), scen.samples(p.h_max) + 1)]
+
+
 def make_links(scen: Scenario, channel: dict, seed: int) -> dict:
     """ImpairedLinks for both directions, seeded as the channel process seeds them (ms: seed,
     sm: seed + 1)."""
@@ -305,8 +377,8 @@ def make_links(scen: Scenario, channel: dict, seed: int) -> dict:
     if scen.dgpc.placement != "slave":
         raise ValueError(f"scenario {scen.name!r}: impairments need placement = 'slave' (the supervisor's "
                          "hold and resume run where the controller sees fresh slave data)")
-    return {"ms": ImpairedLink(channel["ms"], seed, scen.samples(scen.delay_ms), scen.Ts),
-            "sm": ImpairedLink(channel["sm"], seed + 1, scen.samples(scen.delay_sm), scen.Ts)}
+    return {"ms": ImpairedLink(channel["ms"], seed, scen.playout_d("ms"), scen.Ts),
+            "sm": ImpairedLink(channel["sm"], seed + 1, scen.playout_d("sm"), scen.Ts)}
 
 
 TRACE_NAMES = ("x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "F_e_felt", "u_s", "w", "dw", "e", "x_m_pred",
@@ -318,7 +390,8 @@ def simulate(scen: Scenario, check: bool = True, channel: dict | None = None, se
     """Run the scenario offline. channel: {"ms": ImpairmentConfig, "sm": ImpairmentConfig} applies the
     channel's seeded impairments (impairments.load_channel_config reads them from a TOML file)."""
     if check and controller_spec(scen).design_checked:
-        check_stability(scen)
+        for s in adaptive_nominals(scen):
+            check_stability(s)
     links = make_links(scen, channel, seed) if channel is not None else None
     loop = Loop(scen, links)
     N = scen.steps
@@ -326,6 +399,8 @@ def simulate(scen: Scenario, check: bool = True, channel: dict | None = None, se
     oper = human.make(scen, t)  # the force profile, or the arm on an intended motion
     tr = {k: np.empty(N) for k in TRACE_NAMES}
     tr["x_int"] = oper.x_int
+    if loop.adaptive is not None:
+        tr["h_ms"], tr["h_sm"] = np.empty(N), np.empty(N)
     for n in range(N):
         X_m, X_s = loop.master.X, loop.slave.X
         tr["x_m"][n], tr["v_m"][n] = X_m
@@ -346,6 +421,8 @@ def simulate(scen: Scenario, check: bool = True, channel: dict | None = None, se
         tr["saturated"][n] = sl.saturated
         tr["concealed"][n] = sl.concealed
         tr["op_concealed"][n] = op.concealed
+        if loop.adaptive is not None:
+            tr["h_ms"][n], tr["h_sm"][n] = loop.d_ms * scen.Ts, loop.d_sm * scen.Ts
     tr["error"] = tr["x_s"] - tr["x_m"]
     p = closed_loop_poles(scen) if poles else np.array([np.nan])
     sup = {"slave": loop.side.summary(), "operator": loop.op.summary()}

@@ -279,6 +279,19 @@ class SlaveSide:
         self.d_sm = d_sm
         self._fe = deque([0.0] * (self.d + d_sm + 2), maxlen=self.d + d_sm + 2)
 
+    def retime(self, d: int, d_sm: int, reserve: int = 0) -> None:
+        """The playout delays from this tick on (issue 22: an agreed switch of h_ms or h_sm): the
+        concealment's felt force, the master prediction and a rejoin in progress use them. reserve:
+        keep this many F_e (at least d + d_sm + 2), so that a later, larger d finds its history."""
+        need = max(d + d_sm + 2, reserve)
+        if need > (self._fe.maxlen or 0):
+            self._fe = deque(self._fe, maxlen=need)
+        if d != self.d:
+            self.pred = MasterPredictor(self.model, self.Ts, d)
+            if self.blend is not None:
+                self.blend.Ad_pow = np.linalg.matrix_power(self.blend.A, d)
+        self.d, self.d_sm = d, d_sm
+
     def _fe_at(self, n: int, i: int) -> float:
         """F_e(i) from the ring (i < n); zero before the start."""
         back = n - 1 - i
@@ -294,9 +307,10 @@ class SlaveSide:
 
     def tick(self, n: int, sample: MasterState | np.ndarray | None, X_s: np.ndarray, F_e: float,
              ss_old: SlaveState | np.ndarray | None = None, peer_alive: bool | None = None,
-             late: int = 0) -> SlaveTick:
+             late: int = 0, repeat: bool = False) -> SlaveTick:
         """sample: the master sample due (a vector in MasterState's order will do), None when missing;
-        ss_old: the slave sample the operator placement's controller sees."""
+        ss_old: the slave sample the operator placement's controller sees; repeat: the sample is the
+        previous tick's again (a larger playout delay: the slave waits), not a new one."""
         sup, cfg = self.sup, self.cfg
         if ss_old is not None:
             ss_old = SlaveState.of(ss_old)
@@ -305,7 +319,7 @@ class SlaveSide:
         prev = sup.state
         state = sup.update(n, sample is not None, peer_alive)
         if sample is not None:
-            ms = self.conceal.use(sample)
+            ms = self.conceal.last if repeat else self.conceal.use(sample)
         else:
             # felt at the master over step k-1: F_e(k-1-d_sm) as this slave sent it
             ms = self.conceal.conceal(self._fe_at(n, n - self.d - 1 - self.d_sm))
