@@ -30,6 +30,14 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"teleop sim: {e}", file=sys.stderr)
         return 2
     warn("sim", notes)
+    try:
+        scen = with_playout_h(scen, args.playout_h)
+    except ValueError as e:
+        print(f"teleop sim: {e}", file=sys.stderr)
+        return 2
+    if scen.playout.auto and args.channel_config is None:
+        print("teleop sim: --playout-h auto needs --channel-config (a channel whose delay can change)", file=sys.stderr)
+        return 2
     if args.channel_config is not None:
         from .core.impairments import load_channel_config
 
@@ -208,6 +216,24 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         return 2
 
 
+def with_playout_h(scen, value: str | None):
+    """--playout-h S or auto over the scenario's [playout] h (issue 22); validated."""
+    from dataclasses import replace
+
+    if value is None:
+        return scen
+    if value != "auto":
+        try:
+            h = float(value)
+        except ValueError:
+            raise ValueError(f"--playout-h {value!r}: give seconds or auto") from None
+        scen = replace(scen, playout=replace(scen.playout, h=h))
+    else:
+        scen = replace(scen, playout=replace(scen.playout, h="auto"))
+    scen.validate()
+    return scen
+
+
 def _add_sim(sub: argparse._SubParsersAction) -> None:
     from .runtime.frontdoor import seconds
 
@@ -220,6 +246,9 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
                    help="apply the channel's impairments offline ([ms], [sm]; docs/channel.md), seeded as "
                         "`teleop run --channel-config` seeds them")
     s.add_argument("--seed", type=int, default=1, help="seed of the impairment random streams (as teleop run)")
+    s.add_argument("--playout-h", default=None, metavar="S|auto",
+                   help="playout delay h (s, both directions) or auto: adapted to the measured delay, the DGPC "
+                        "re-designed for each h ([playout] in the scenario TOML; docs/adaptive-h.md)")
     s.add_argument("--no-figure", action="store_true")
     s.add_argument("--no-recording", action="store_true")
     from .runtime.frontdoor import add_controller_args

@@ -163,7 +163,7 @@ def change_event(ch: HChange, n: int, Ts: float) -> dict[str, Any]:
     """The supervisor event of a completed change (supervisor.event's fields)."""
     return {"t_s": round(n * Ts, 9), "n": n, "role": PROPOSER[ch.direction], "kind": "h_changed",
             "detail": f"h_{ch.direction} {ch.d_old * Ts:.3g} s -> {ch.d_new * Ts:.3g} s (d {ch.d_old} -> {ch.d_new}), "
-                      f"proposed at tick {ch.n}, switch from tick {ch.n_switch}: {ch.kind}: {ch.reason}"}
+                      f"proposed at tick {ch.n}, switched over ticks {ch.n_switch}-{n}: {ch.kind}: {ch.reason}"}
 
 
 __all__ = ["DIRECTIONS", "PROPOSER", "Direction", "HChange", "PlayoutConfig", "change_event"]

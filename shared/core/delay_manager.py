@@ -18,7 +18,7 @@ playout) and proposes a new d in whole periods, clamped to [d_min, d_max]:
   delay D is judged as it will be at the switch, D + slope x lead Ts, with slope = the smaller of
   the last two differences of the per-interval *minima*, per second, if > 0 (a ramp gives its rate
   1.5 s after it starts; a step rises in one interval only, and outliers do not move minima: neither
-  is extrapolated), plus `guard_s`. As soon as `confirm` samples of the current or the previous interval need more
+  is extrapolated; below SLOPE_MIN it is 0), plus `guard_s`. As soon as `confirm` samples of the current or the previous interval need more
   than d so judged, d is raised to d_req of the largest recent delay projected over 2 lead (until
   the next change can take effect), never below the quantile's d, plus `up_headroom` periods. A
   single outlier (fewer than `confirm` samples) never raises h, and its interval only weighs
@@ -41,6 +41,9 @@ from dataclasses import dataclass
 import numpy as np
 
 RAISE, LOWER = "raise", "lower"
+# s/s: a smaller rise of the per-interval minima is no ramp (transport and clock jitter of a constant path:
+# 5 ms per 0.5 s interval), so that a flat path is judged the same offline and distributed
+SLOPE_MIN = 0.01
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,8 @@ class DelayManager:
             self._minima.append(self._cur_min)
             if len(self._minima) == self._minima.maxlen:
                 m = list(self._minima)
-                self.slope = max(0.0, float(np.min(np.diff(m))) / self.cfg.interval_s)
+                slope = float(np.min(np.diff(m))) / self.cfg.interval_s
+                self.slope = slope if slope > SLOPE_MIN else 0.0
         self._recent_max.append(self._cur_proj)
         self._cur_max = self._cur_proj = -math.inf
         self._cur_min = math.inf

@@ -29,7 +29,7 @@ class ImpairedLink:
         self._late: list[tuple[float, int]] = []  # (arrival, k) of samples whose tick has passed
         self._arrivals: list[tuple[float, int, float]] = []  # (arrival, k, delay) not yet drained
         self.last_taken = 0
-        self.sent = self.taken = self.missing = self.late = 0
+        self.sent = self.taken = self.missing = self.late = self.skipped = 0
 
     def put(self, k: int, vec: np.ndarray) -> None:
         t_send = (k - 1) * self.Ts
@@ -73,12 +73,13 @@ class ImpairedLink:
         return out, n_late
 
     def _expire(self, k: int) -> None:
-        got = self._by_k.pop(k, None)
-        if got is not None:
-            heapq.heappush(self._late, (got[0], k))
+        """A k the consumer skipped (a lower playout delay, playout.Retimer): not a take, so its sample,
+        arrived or not, is discarded and never late (playout.Mailbox's `skipped`)."""
+        self._by_k.pop(k, None)
+        self.skipped += 1
 
     def stats(self) -> dict:
-        return {"sent": self.sent, "taken": self.taken, "missing": self.missing, "late_arrivals": self.late,
+        return {"sent": self.sent, "taken": self.taken, "missing": self.missing, "late_arrivals": self.late, "skipped": self.skipped,
                 "impairment": self.imp.stats()}
 
 

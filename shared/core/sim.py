@@ -220,8 +220,13 @@ def analysis_loop(scen: Scenario) -> Loop:
     moves none of the loop's; its sums are not in the packed state, so the probes run without it."""
     from dataclasses import replace
 
+    from .adaptive import PlayoutConfig
     from .force_predict import ForcePredictorConfig
 
+    if scen.playout.auto:  # [playout] h = "auto": the loop of the starting h (each h's: adaptive_nominals)
+        h_ms, h_sm = scen.playout_d("ms") * scen.Ts, scen.playout_d("sm") * scen.Ts
+        scen = replace(scen, playout=PlayoutConfig(), dgpc=replace(scen.dgpc, h=h_ms), delay_ms=h_ms, delay_sm=h_sm,
+                       transport_margin=0.0)
     return Loop(replace(scen, force_predictor=ForcePredictorConfig()), limits=NO_LIMITS)
 
 
