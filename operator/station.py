@@ -76,8 +76,9 @@ class OperatorRun(RoleRun):
 
     def __init__(self, node: Node) -> None:
         args, keys = node.args, node.keys
-        super().__init__(node, keys.sm_rx, SlaveSample, keys.ms_tx, "slave", node.scen.delay_sm,
+        super().__init__(node, keys.sm_rx, SlaveSample, keys.ms_tx, "slave", node.scen.playout_d("sm") * node.scen.Ts,
                          ext_len=len(controller_spec(node.scen).sm_ext))
+        self.ad = None  # [playout] h = "auto": adaptive_rt.AdaptiveEnd, from the start
         self.peer_est = PeerEstimate()
         peer_sub = node.session.declare_subscriber(keys.status("slave"), self.peer_est.on_status)
         node.on_close(peer_sub.undeclare)
@@ -100,6 +101,10 @@ class OperatorRun(RoleRun):
         node.journal_start(f"{N} steps of {Ts * 1e3:g} ms, h = {d * Ts:.3f} s (d = {d}) toward the operator, clock "
                            f"offset slave - operator {snap['offset'] * 1e3:+.2f} ms (bound {snap['bound'] * 1e3:.2f} ms)")
         self.master = MasterStation(scen.plant, Ts)
+        if scen.playout.auto:
+            from ..shared.runtime.adaptive_rt import AdaptiveEnd
+
+            self.ad = AdaptiveEnd(node, self.rx, d, scen.playout_d("ms"))
         self.side = make_operator_side(scen)  # the controller's operator half; conceal, then fade, as teleop sim
         self.human = human.make(scen, np.arange(N) * Ts)  # the force profile, or the arm on an intended motion
         self.tr = {k: np.full(N, np.nan) for k in ("x_m", "v_m", "F_h", "F_e_felt", "sm_delay", "concealed", "state",
@@ -117,7 +122,12 @@ class OperatorRun(RoleRun):
         if n % 10 == 0 and tracker.has_estimate():
             stale = n < self.own_offset_until or tracker.stepping
             rx.set_clock_offset(-tracker.offset() if stale else best_offset(tracker, self.peer_est))  # rx - tx
-        vec, delay, late = take_due(rx, n, self.d, SlaveState)
+        if self.ad is None:
+            vec, delay, late = take_due(rx, n, self.d, SlaveState)
+        else:
+            vec, delay, late, _ = self.ad.take(n, SlaveState)  # a repeat hands the last sample again
+            self.side.sup.events.extend(self.ad.events)
+            self.ad.events.clear()
         X_m = self.master.X
         F_h = self.human.force(n, X_m)  # from X_m(n) alone: known before the felt force, as offline
         out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late, X_m=X_m, F_h=F_h)
@@ -163,7 +173,8 @@ class OperatorRun(RoleRun):
                 "motion": node.scen.operator.motion if node.scen.operator.model == "arm" else None, "realtime": getattr(node, "realtime", None),
                 "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
                 "status_unreadable": node.status_unreadable,
-                "cpu_s": self.cpu_s(), "gc": self.gc_summary()}
+                "cpu_s": self.cpu_s(), "gc": self.gc_summary(),
+                "adaptive": self.ad.summary() if self.ad is not None else None}
 
     def finish(self) -> int:
         node, n_done, st = self.node, self.n_done, self.rx.buf

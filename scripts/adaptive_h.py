@@ -38,6 +38,10 @@ TRACES = ROOT / "scenarios" / "adaptive-h"
 TS = 0.05
 N_TRACE = 2000  # lines (sample k uses line k, sent at (k - 1) Ts): 100 s at 20 Hz, no cycling in a 40 s run
 SCENARIOS = ("step-up", "step-down", "ramp", "hand-over", "random-walk")
+# the emulated delay is the issue's value less this: room for the processes' own transport (as the 1 kHz
+# built-ins' transport_margin, docs/timing.md), so that no arrival coincides with a tick and no delay with
+# an edge of the delay manager's 10 ms buckets: the offline and the distributed run then see the same
+OFF_GRID_S = 0.035
 
 
 def _profile(name: str, t: np.ndarray) -> np.ndarray:
@@ -66,11 +70,12 @@ def write_traces() -> None:
     TRACES.mkdir(parents=True, exist_ok=True)
     t = (np.arange(N_TRACE) - 1) * TS
     for name in SCENARIOS:
-        delays = np.round(np.maximum(0.0, _profile(name, t)), 6)
+        delays = np.round(np.maximum(0.0, _profile(name, t) - OFF_GRID_S), 6)
         (TRACES / f"{name}.txt").write_text(
             f"# issue 22 delay trace '{name}': line k = delay (s) of the sample of state k, sent at (k - 1) Ts, "
-            f"Ts = {TS} s (scripts/adaptive_h.py --write-traces)\ndelay_s\n" + "\n".join(f"{d:g}" for d in delays) + "\n")
-        outage = "outages = [[10.0, 10.5]]\n" if name == "hand-over" else ""
+            f"Ts = {TS} s; the issue's delay less {OFF_GRID_S * 1e3:g} ms (scripts/adaptive_h.py --write-traces)\ndelay_s\n" + "\n".join(f"{d:g}" for d in delays) + "\n")
+        # the 0.5 s outage: the samples sent in [10.05, 10.5] (edges off the tick grid: no rounding decides)
+        outage = "outages = [[10.025, 10.525]]\n" if name == "hand-over" else ""
         (TRACES / f"{name}.toml").write_text(
             f"# issue 22: delay scenario '{name}' on both directions (docs/adaptive-h.md)\n"
             f'[ms]\ntrace_file = "{name}.txt"\n{outage}\n[sm]\ntrace_file = "{name}.txt"\n{outage}')

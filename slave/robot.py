@@ -12,7 +12,14 @@ import numpy as np
 
 from ..shared.core.protocol import MasterSample, SlaveSample, encode
 from ..shared.core.samples import MasterState
-from ..shared.core.sim import SlavePlant, UnstableTuning, check_stability, controller_spec, make_slave_side
+from ..shared.core.sim import (
+    SlavePlant,
+    UnstableTuning,
+    adaptive_nominals,
+    check_stability,
+    controller_spec,
+    make_slave_side,
+)
 from ..shared.core.supervisor import HOLD, STATE_CODE, SlaveTick
 from ..shared.runtime.node import Node, RoleRun, Start, add_common_args, run_role, take_due
 from ..shared.runtime.rt import Ticker
@@ -35,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"scenario {scen.name!r} has placement = 'operator': the distributed slave "
                              "hosts the DGPC itself; use placement = 'slave'")
         if controller_spec(scen).design_checked:
-            check_stability(scen)
+            for s in adaptive_nominals(scen):  # [playout] h = "auto": every h's design
+                check_stability(s)
     except (ValueError, UnstableTuning) as e:
         print(f"teleop slave: refusing to start: {e}", file=sys.stderr)
         return 2
@@ -61,9 +69,10 @@ class SlaveRun(RoleRun):
 
     def __init__(self, node: Node) -> None:
         args, scen, keys = node.args, node.scen, node.keys
-        super().__init__(node, keys.ms_rx, MasterSample, keys.sm_tx, "operator", scen.delay_ms,
+        super().__init__(node, keys.ms_rx, MasterSample, keys.sm_tx, "operator", scen.playout_d("ms") * scen.Ts,
                          ext_len=len(controller_spec(scen).ms_ext))
-        self.d_sm = scen.samples(scen.delay_sm)  # until the start says the operator's own
+        self.d_sm = scen.playout_d("sm")  # until the start says the operator's own
+        self.ad = None  # [playout] h = "auto": adaptive_rt.AdaptiveEnd, from the start
         node.open_telemetry()
         self.peers = ("operator",) if args.direct else ("operator", "channel")
 
@@ -98,6 +107,10 @@ class SlaveRun(RoleRun):
                            f"toward the operator, clock offset operator - slave {off * 1e3:+.2f} ms (bound "
                            f"{snap['bound'] * 1e3:.2f} ms)")
         self.plant = SlavePlant(node.scen.plant, Ts)
+        if node.scen.playout.auto:
+            from ..shared.runtime.adaptive_rt import AdaptiveEnd
+
+            self.ad = AdaptiveEnd(node, self.rx, d, self.d_sm)
         self.tr = {k: np.full(N, np.nan) for k in self.TRACES}
         self.ticker = Ticker(self.epoch, Ts)
         self.logged_events = 0
@@ -107,10 +120,14 @@ class SlaveRun(RoleRun):
         self.ticker.wait(n)
         if node.tick_events(n, self.ticker, tracker) or n % 10 == 0:  # re-based after a clock step, or due
             rx.set_clock_offset(-tracker.offset())
-        vec, delay, late = take_due(rx, n, self.d, MasterState)
+        repeat = False
+        if self.ad is None:
+            vec, delay, late = take_due(rx, n, self.d, MasterState)
+        else:
+            vec, delay, late, repeat = self._take_adaptive(n)
         F_e = plant.F_e
         tr["x_s"][n], tr["v_s"][n] = plant.X
-        out = self.side.tick(n, vec, plant.X, F_e, peer_alive=node.peer_alive(self.peers), late=late)
+        out = self.side.tick(n, vec, plant.X, F_e, peer_alive=node.peer_alive(self.peers), late=late, repeat=repeat)
         plant.step(out.u_s)
         ss = self.side.sample_out(plant.X, plant.F_e, out.u_s)  # the physics and the controller's extras
         self.pub.put(node.seal(encode(SlaveSample(seq=n + 1, k=n + 1, t_send=time.time(), x_s=ss.x_s, v_s=ss.v_s,
@@ -124,6 +141,17 @@ class SlaveRun(RoleRun):
         self._report(n, out, delay, F_e)
         self.n_done = n + 1
         node.checkpoint(self.n_done, self.result, self.traces)  # a kill -9 loses at most the last second
+
+    def _take_adaptive(self, n: int) -> tuple:
+        """The re-timed take (adaptive_rt); the DGPC re-designed and the concealment re-timed at a switch."""
+        ad, side = self.ad, self.side
+        got = ad.take(n, MasterState)
+        side.sup.events.extend(ad.events)
+        ad.events.clear()
+        if (ad.own.d, ad.back.d) != (side.d, side.d_sm):
+            side.ctrl.set_d(ad.own.d)
+            side.retime(ad.own.d, ad.back.d)
+        return got
 
     def _report(self, n: int, out: SlaveTick, delay: float, F_e: float) -> None:
         """Telemetry for the monitor, the supervisor's events, the status message (with the clock)."""
@@ -155,7 +183,8 @@ class SlaveRun(RoleRun):
                 "limits": {"u_max_N": scen.limits.u_max_N, "du_max_N_per_s": scen.limits.du_max_N_per_s},
                 "realtime": getattr(node, "realtime", None), "peers": node.liveness.snapshot(),
                 "ctl_rejected": dict(node.ctl_rejected), "status_unreadable": node.status_unreadable,
-                "cpu_s": self.cpu_s(), "gc": self.gc_summary()}
+                "cpu_s": self.cpu_s(), "gc": self.gc_summary(),
+                "adaptive": self.ad.summary() if self.ad is not None else None}
 
     def finish(self) -> int:
         node, n_done, st, tr = self.node, self.n_done, self.rx.buf, self.tr
@@ -172,8 +201,8 @@ class SlaveRun(RoleRun):
         if n_done != self.N:
             return 130
         events = self.side.sup.events
-        held_late = any(e["kind"] == "delay_beyond_h" or (e["kind"] == "hold_entered" and "delay_beyond_h" in e["detail"])
-                        for e in events)
+        held_late = any((e["kind"] == "delay_beyond_h" and self.ad is None)  # auto raises h: only a hold for it counts
+                        or (e["kind"] == "hold_entered" and "delay_beyond_h" in e["detail"]) for e in events)
         if held_late and not node.args.allow_hold:
             print(f"teleop slave: the measured delay exceeded h = {self.d * self.Ts:g} s and the slave held (see "
                   f"events); raise --playout-h, or pass --allow-hold to accept it (exit {EXIT_HELD})", file=sys.stderr)

@@ -147,9 +147,9 @@ def test_hchange_message_round_trip_and_refusals():
 
 
 def test_step_up_trace_offline():
-    """0.1 s -> 0.8 s at 10 s: the 0.7 s gap is a lost link (no hold for delay beyond h), h rises once
-    per direction to 0.85 s, an event each, and tracking resumes at the new h."""
-    scen = _paper(0.1, h_max=2.0)
+    """0.065 s -> 0.765 s at 10 s (the issue's 0.1 -> 0.8 s less 35 ms): the 0.7 s gap is a lost link (no hold
+    for delay beyond h), h rises once per direction to 0.8 s, an event each, and tracking resumes at the new h."""
+    scen = _paper(0.05, h_max=2.0)
     scen = replace(scen, duration=20.0)
     chan = load_channel_config(ROOT / "scenarios" / "adaptive-h" / "step-up.toml", 0.0, 0.0)
     res = sim.simulate(scen, check=False, channel=chan, poles=False)
@@ -157,7 +157,7 @@ def test_step_up_trace_offline():
     holds = [e for e in sl["events"] if e["kind"] == "hold_entered"]
     assert len(holds) == 1 and holds[0]["detail"].startswith("link_lost")
     changes = [e for e in sl["events"] + res.supervisor["operator"]["events"] if e["kind"] == "h_changed"]
-    assert len(changes) == 2 and all("0.1 s -> 0.85 s" in e["detail"] for e in changes)
-    assert res.traces["h_ms"][-1] == pytest.approx(0.85) and res.traces["h_sm"][-1] == pytest.approx(0.85)
+    assert len(changes) == 2 and all("0.05 s -> 0.8 s" in e["detail"] for e in changes)
+    assert res.traces["h_ms"][-1] == pytest.approx(0.8) and res.traces["h_sm"][-1] == pytest.approx(0.8)
     assert 0.7 <= sl["time_in_state_s"]["HOLD"] <= 1.7  # the gap (0.7 s), detection, lead and repeats
     assert res.traces["state"][-1] in (0.0, 3.0)  # TRACKING or RESUMING, not HOLD

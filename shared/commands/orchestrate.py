@@ -32,6 +32,7 @@ import sys
 import threading
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +43,7 @@ from ..core.auth import ENV_KEY, NONCE_LEN, SampleAuth
 from ..core.protocol import Keys
 from ..core.scenario import Scenario
 from ..runtime.frontdoor import OutDir, add_controller_args, scenario_for, seconds, warn
-from ..runtime.node import publish_start, publish_stop
+from ..runtime.node import playout_h_arg, publish_start, publish_stop
 from ..runtime.procs import die_with_parent
 from ..runtime.rt import add_rt_args, realtime_from_args
 from ..runtime.session import SessionError, SessionOptions, open_session
@@ -94,7 +95,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--channel-config", type=Path, default=None, help="impairments TOML ([ms], [sm])")
     p.add_argument("--seed", type=int, default=1)
     add_controller_args(p)
-    p.add_argument("--playout-h", type=float, default=None, help="playout delay h at both ends (s)")
+    p.add_argument("--playout-h", type=playout_h_arg, default=None, metavar="S|auto",
+                   help="playout delay h at both ends (s), or auto (docs/adaptive-h.md)")
     p.add_argument("--no-channel", action="store_true", help="operator and slave talk directly")
     p.add_argument("--sample-key", type=Path, default=None, metavar="FILE",
                    help="seal with this key ring instead of a fresh per-run key (a provisioned deployment key)")
@@ -275,6 +277,11 @@ def check_inputs(a: argparse.Namespace) -> tuple[Scenario, list[str]]:
 
     scen, notes = scenario_for(a.scenario, a.duration, a.force_csv, getattr(a, "controller", None),
                                getattr(a, "motion", None))
+    if a.playout_h == "auto":  # as every role does with it (node.Node): [playout] h = "auto"
+        scen = replace(scen, playout=replace(scen.playout, h="auto"))
+        scen.validate()
+    if scen.playout.auto and (a.no_channel or a.channel_config is None):
+        raise ValueError('[playout] h = "auto" needs the channel and --channel-config (a path whose delay can change)')
     if a.no_channel and (a.channel_config is not None or a.restart_channel_after is not None):
         raise ValueError("--channel-config and --restart-channel-after need the channel; drop --no-channel")
     if not a.no_channel:
@@ -413,7 +420,7 @@ class _Run:
                      else SampleAuth.from_file(a.sample_key) if a.sample_key is not None else SampleAuth.generate())
         self.nonce = secrets.token_bytes(NONCE_LEN)
         # the operator's playout delay, which the slave needs for F_e as felt at the master (in the start)
-        self.d_sm = round((a.playout_h if a.playout_h is not None else scen.delay_sm) / scen.Ts)
+        self.d_sm = round(a.playout_h / scen.Ts) if a.playout_h not in (None, "auto") else scen.playout_d("sm")
         self.status.mode = "sealed" if self.auth is not None else "INSECURE"
 
     def run_info(self) -> dict:

@@ -136,7 +136,9 @@ def _tracking(P: _Parts, scen: Scenario, N: int, d_ms: int, d_sm: int
         tracking.update(floor_metrics(joint, scen.plant, Ts, d_ms, scen.force_predictor))  # with a predictor
         tracking.update(bilateral_metrics(joint, d_ms, d_sm))  # the metrics every scheme is compared on
         ref = replace(scen, duration=N * Ts, delay_ms=d_ms * Ts, delay_sm=d_sm * Ts)
-        sim = simulate(ref, check=False, poles=False)  # only its x_s is compared
+        # [playout] h = "auto" adapts to a channel: the constant-delay reference is the starting h's
+        const = replace(ref, playout=replace(ref.playout, h=None)) if ref.playout.auto else ref
+        sim = simulate(const, check=False, poles=False)  # only its x_s is compared
         diff = np.abs(joint["x_s"] - sim.traces["x_s"][:N])
         faulted = _same_faults(ref, P.chs)
         if faulted is not None:

@@ -36,7 +36,7 @@ class PlayoutConfig:
     interval_s: float = 0.5
     confirm: int = 3
     up_headroom: int = 1
-    guard_s: float = 0.02
+    guard_s: float = 0.01
     down_hysteresis: int = 2
     down_hold_s: float = 1.0
     retime: str = "stepwise"      # "stepwise" (one period per tick) or "at-once"

@@ -59,7 +59,7 @@ class DelayManagerConfig:
     margin_s: float = 0.01         # s: transport and clock bound added to a delay
     confirm: int = 3               # samples needing more than d, within two intervals, that raise d
     up_headroom: int = 1           # periods added on a raise (so a slowly rising delay raises less often)
-    guard_s: float = 0.02          # s: a delay this close to what h covers already counts as needing more
+    guard_s: float = 0.01          # s: a delay this close to what h covers already counts as needing more
     down_hysteresis: int = 2       # periods the quantile's d must lie below d to lower it
     down_hold_s: float = 1.0       # s: ... without a break
 

@@ -276,6 +276,7 @@ class Mailbox(Generic[S]):
         self.delays = Stats(stats_window)
         self.slacks = Stats(stats_window)
         self.last_delay: float | None = None
+        self.arrived: list[float] | None = None  # track_arrivals(): delays since the last drain_arrivals()
         self.pushed = self.accepted = self.duplicate = self.stale = self.out_of_window = self.rejected = 0
         self.future_t_send = self.old_t_send = 0
         self.takes = self.taken_ok = self.late = self.lost = self.skipped = self.discarded = 0
@@ -341,7 +342,19 @@ class Mailbox(Generic[S]):
         delay = t_arrival - (sample.t_send + self.offset)
         self.delays.add(delay)
         self.last_delay = delay
+        if self.arrived is not None:
+            self.arrived.append(delay)
         return delay
+
+    def track_arrivals(self) -> None:
+        """Keep the delay of every first copy (accepted or stale) until drain_arrivals(): the input of
+        an adaptive playout's delay manager (delay_manager.py), drained every tick."""
+        if self.arrived is None:
+            self.arrived = []
+
+    def drain_arrivals(self) -> list[float]:
+        out, self.arrived = self.arrived or [], [] if self.arrived is not None else None
+        return out
 
     # --- consumer side ----------------------------------------------------------------------------
 

@@ -87,8 +87,9 @@ def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--no-telemetry", "--no-rerun", dest="no_telemetry", action="store_true",
                    help="publish no telemetry for the monitor (teleop/<name>/telemetry/<role>)")
     p.add_argument("--direct", action="store_true", help="no channel: subscribe to the peer's tx key")
-    p.add_argument("--playout-h", type=float, default=None,
-                   help="constant playout delay h (s); default: the scenario's delay toward this process")
+    p.add_argument("--playout-h", type=playout_h_arg, default=None, metavar="S|auto",
+                   help="constant playout delay h (s), or auto (adapted to the measured delay, both ends: "
+                        "docs/adaptive-h.md); default: the scenario's [playout] h, else its delay toward this process")
     p.add_argument("--lead", action="store_true",
                    help="start the run when the peers are ready (what `teleop run` does itself)")
     p.add_argument("--wait-start", type=float, default=60.0, help="seconds to wait for the start message")
@@ -100,6 +101,16 @@ def add_common_args(p: argparse.ArgumentParser, role: str) -> None:
                    help="run unsealed: no sample key, samples and control messages unauthenticated")
     SessionOptions.add_arguments(p)
     add_rt_args(p)  # --realtime, --rt-priority, --rt-threads
+
+
+def playout_h_arg(value: str) -> float | str:
+    """--playout-h: seconds, or auto."""
+    if value == "auto":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r}: give seconds or auto") from None
 
 
 def sample_publisher(session: Any, key: str) -> Any:
@@ -163,6 +174,12 @@ class Node:
             from dataclasses import replace
 
             self.scen = replace(self.scen, duration=args.duration)
+        if getattr(args, "playout_h", None) == "auto":  # --playout-h auto: [playout] h = "auto" (issue 22)
+            from dataclasses import replace
+
+            self.scen = replace(self.scen, playout=replace(self.scen.playout, h="auto"))
+            self.scen.validate()
+        self.on_h_change: Callable[[dict], str | None] | None = None  # an adaptive playout's (adaptive_rt.py)
         self.keys = Keys(args.name, direct=args.direct)
         self.auth = _sample_auth(role, args)
         self._ctl_seal = self.auth.bind(self.keys.name, b"", "ctl") if self.auth is not None else None
@@ -287,6 +304,13 @@ class Node:
                 return "unverifiable"
             self.stop.set()
             return None
+        if cmd == "h_change":  # an adaptive playout's agreed switch (adaptive_rt.py); others ignore it
+            st = self._start
+            if self.on_h_change is None:
+                return None
+            if st is None or msg.get("nonce", b"") != st.nonce:
+                return "not_this_run"
+            return self.on_h_change(msg)
         return "unknown_cmd"
 
     def opener(self, direction: str) -> Seal | None:
@@ -660,8 +684,13 @@ class RoleRun:
         node.install_signals()
         self.Ts, self.N = node.scen.Ts, node.scen.steps
         self.d = playout_steps(node.args, default_h, self.Ts)
-        self.rx = PlayoutWorker(node.session, rx_key, self.d * self.Ts, expect=expect, Ts=self.Ts, auth=node.auth,
+        auto = node.scen.playout.auto
+        # adaptive: the mailbox's window and the age bound are those of the largest h
+        self.rx = PlayoutWorker(node.session, rx_key, node.scen.playout.h_max if auto else self.d * self.Ts,
+                                expect=expect, Ts=self.Ts, auth=node.auth,
                                 ext_len=ext_len)  # the peer half's extras per sample
+        if auto:
+            self.rx.buf.track_arrivals()
         node.on_close(self.rx.close)
         self.pub = sample_publisher(node.session, tx_key)
         self.tracker = ClockTracker(node.session, node.keys.clock(peer))
@@ -723,14 +752,15 @@ class RoleRun:
         return (cpu1.ru_utime + cpu1.ru_stime) - (self._cpu0.ru_utime + self._cpu0.ru_stime)
 
 
-def take_due(worker: PlayoutWorker, n: int, d: int, state: type[S]) -> tuple[S | None, float, int]:
+def take_due(worker: PlayoutWorker, n: int, d: int, state: type[S], k: int | None = None
+             ) -> tuple[S | None, float, int]:
     """The peer's sample due at tick n (step k = n - d: played out at the constant delay h = d Ts) as
     the core's typed `state` (core/samples.py: MasterState or SlaveState, read by field name from the
     wire sample), its reconstructed one-way delay (NaN when none), and how many samples came late
     since the last tick. Before k = 1: the zero initial conditions both ends know. None: not there
     at its tick (the supervisor conceals, then holds). The operator's and the slave's loops both take
-    their samples here."""
-    j = n - d
+    their samples here. k: the step to take when an adaptive playout re-times it (default n - d)."""
+    j = n - d if k is None else k
     delay = float("nan")
     phys = state._fields[:4]  # the physics; the controller's extras follow (samples.py)
     if j <= 0:
@@ -744,7 +774,7 @@ def take_due(worker: PlayoutWorker, n: int, d: int, state: type[S]) -> tuple[S |
 
 def playout_steps(args: argparse.Namespace, default_h: float, Ts: float) -> int:
     """The constant playout delay in samples: --playout-h, else the scenario's delay."""
-    h = args.playout_h if args.playout_h is not None else default_h
+    h = args.playout_h if args.playout_h not in (None, "auto") else default_h
     d = round(h / Ts)
     if h < 0 or abs(d * Ts - h) > 1e-9:
         raise ValueError(f"--playout-h {h} must be a non-negative multiple of Ts = {Ts}")
@@ -934,6 +964,11 @@ class PlayoutWorker:
     def drain_late(self) -> list[Late]:
         with self.lock:
             return self.buf.drain_late()
+
+    def drain_arrivals(self) -> list[float]:
+        """The delays of the samples that arrived since the last call (Mailbox.track_arrivals)."""
+        with self.lock:
+            return self.buf.drain_arrivals()
 
     def stats(self, defer: bool = False) -> dict:
         with self.lock:
