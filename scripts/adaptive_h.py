@@ -102,17 +102,19 @@ TUNING: dict = {}  # [playout] overrides (--set key=value)
 
 
 def run_case(name: str, mode: str, duration: float, retime: str = "stepwise", check: bool = False) -> dict:
-    """One run: mode "max", "start" (h fixed) or "auto"; "free" is the fault-free reference (h of the
-    start, a constant channel at the starting delay)."""
+    """One run: mode "max", "start" (h fixed) or "auto"; "free" and "freemax" are the fault-free
+    references (a constant channel at the starting delay with the start's h, at the maximum delay with
+    the maximum's h)."""
     delays = trace_delays(name, duration)
     h_start = fixed_h(float(delays[0]))
     if mode == "auto":
         scen = make_scen(h_start, duration, PlayoutConfig(h="auto", h_min=TS, h_max=2.0, retime=retime, **TUNING))
     else:
-        scen = make_scen(fixed_h(float(delays.max())) if mode == "max" else h_start, duration)
+        scen = make_scen(fixed_h(float(delays.max())) if mode in ("max", "freemax") else h_start, duration)
     chan_path = TRACES / f"{name}.toml"
-    if mode == "free":
-        channel = {k: replace(c, trace_file=None, outages=(), delay_s=float(delays[0]))
+    if mode in ("free", "freemax"):
+        level = float(delays[0] if mode == "free" else delays.max())
+        channel = {k: replace(c, trace_file=None, outages=(), delay_s=level)
                    for k, c in load_channel_config(chan_path, 0.0, 0.0).items()}
     else:
         channel = load_channel_config(chan_path, 0.0, 0.0)
@@ -141,17 +143,18 @@ def summarize(res, wall_s: float) -> dict:
 
 def table(rows: dict, retime: str) -> str:
     head = ("| scenario | way | h (s) | tracking RMS (m) | holds (reason) | HOLD (s) | RESUMING (s) | max abs u_s (N) "
-            "| / fault-free | max abs du_s (N) | h changes ms/sm |")
-    lines = [head, "|" + "---|" * 11]
+            "| / fault-free, start h | / fault-free, max h | max abs du_s (N) | h changes ms/sm |")
+    lines = [head, "|" + "---|" * 12]
     for name, ways in rows.items():
-        free = ways["free"]["max_abs_u_s_N"]
+        free, freemax = ways["free"]["max_abs_u_s_N"], ways["freemax"]["max_abs_u_s_N"]
         for way in ("max", "start", "auto"):
             r = ways[way]
             h = (f"{min(r['h_ms']):.2f}-{max(r['h_ms']):.2f}" if way == "auto" else f"{r['h']:.2f}")
             reasons = ", ".join(sorted(set(r["hold_reasons"]))) or "-"
             lines.append(f"| {name} | {way if way != 'auto' else 'auto (' + retime + ')'} | {h} | {r['rms_m']:.4f} "
                          f"| {r['holds']} ({reasons}) | {r['hold_s']:.2f} | {r['resuming_s']:.2f} "
-                         f"| {r['max_abs_u_s_N']:.2f} | {r['max_abs_u_s_N'] / free:.2f} | {r['max_abs_du_s_N']:.2f} "
+                         f"| {r['max_abs_u_s_N']:.2f} | {r['max_abs_u_s_N'] / free:.2f} | {r['max_abs_u_s_N'] / freemax:.2f} "
+                         f"| {r['max_abs_du_s_N']:.2f} "
                          f"| {r['h_changes_ms']}/{r['h_changes_sm']} |")
     return "\n".join(lines)
 
@@ -203,10 +206,10 @@ def main(argv: list[str] | None = None) -> int:
     rows: dict[str, dict] = {}
     for name in a.only.split(","):
         ways = {}
-        for way in ("free", "max", "start", "auto"):
+        for way in ("free", "freemax", "max", "start", "auto"):
             r = run_case(name, way, a.duration, a.retime)
             delays = trace_delays(name, a.duration)
-            r["h"] = fixed_h(float(delays.max())) if way == "max" else fixed_h(float(delays[0]))
+            r["h"] = fixed_h(float(delays.max())) if way in ("max", "freemax") else fixed_h(float(delays[0]))
             ways[way] = r
         rows[name] = ways
     print(table(rows, a.retime))

@@ -161,3 +161,18 @@ def test_step_up_trace_offline():
     assert res.traces["h_ms"][-1] == pytest.approx(0.8) and res.traces["h_sm"][-1] == pytest.approx(0.8)
     assert 0.7 <= sl["time_in_state_s"]["HOLD"] <= 1.7  # the gap (0.7 s), detection, lead and repeats
     assert res.traces["state"][-1] in (0.0, 3.0)  # TRACKING or RESUMING, not HOLD
+
+
+def test_adaptive_h_script_quick(capsys):
+    """scripts/adaptive_h.py, the rerunnable table of docs/adaptive-h.md, on one trace for 25 s."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("adaptive_h", ROOT / "scripts" / "adaptive_h.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--only", "step-down", "--duration", "25"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| step-down")]
+    assert [r.split("|")[2].strip() for r in rows] == ["max", "start", "auto (stepwise)"]
+    rms = {r.split("|")[2].strip(): float(r.split("|")[4]) for r in rows}
+    assert rms["auto (stepwise)"] < rms["max"]  # h comes down over 17.9-20.5 s: 4.5 s at 0.05 s
+    assert "delay_beyond_h" not in rows[2]
