@@ -53,6 +53,21 @@ def test_retimer_at_once_and_lowering():
         Retimer(2, "sometimes")
 
 
+def test_retimer_rewind_retakes_the_missed_steps():
+    """A raise proposed in a gap: at once, and the steps consumed (missing) in the gap are retaken
+    from their late copies, from n - d_new on, until k passes the highest consumed."""
+    r = Retimer(1, "stepwise")
+    takes(r, 0, 20)  # k = n - 1: 18 is the last consumed
+    r.schedule(20, 6, rewind=True)
+    got = []
+    for n in range(20, 28):
+        got.append((*r.at(n), r.retake))
+    # k = 14 .. 18 retaken (they were consumed at d = 1), then 19, 20, 21 taken as new
+    assert got == [(14, False, 6, True), (15, False, 6, True), (16, False, 6, True), (17, False, 6, True),
+                   (18, False, 6, True), (19, False, 6, False), (20, False, 6, False), (21, False, 6, False)]
+    assert r.retakes == 5 and r.repeats == 0 and not r.pending
+
+
 def _paper(h: float, **playout) -> scenario.Scenario:
     s = scenario.load("paper-1")
     s = replace(s, dgpc=replace(s.dgpc, h=h), delay_ms=h, delay_sm=h)
@@ -159,7 +174,9 @@ def test_step_up_trace_offline():
     changes = [e for e in sl["events"] + res.supervisor["operator"]["events"] if e["kind"] == "h_changed"]
     assert len(changes) == 2 and all("0.05 s -> 0.8 s" in e["detail"] for e in changes)
     assert res.traces["h_ms"][-1] == pytest.approx(0.8) and res.traces["h_sm"][-1] == pytest.approx(0.8)
-    assert 0.7 <= sl["time_in_state_s"]["HOLD"] <= 1.7  # the gap (0.7 s), detection, lead and repeats
+    # the gap (0.75 s), 3 samples to see, the lead; then the rewind: the late copies from n_switch on
+    assert 0.7 <= sl["time_in_state_s"]["HOLD"] <= 1.0
+    assert res.links["ms"]["retaken"] > 0
     assert res.traces["state"][-1] in (0.0, 3.0)  # TRACKING or RESUMING, not HOLD
 
 

@@ -49,6 +49,7 @@ def test_distributed_step_up_equals_offline(tmp_path):
         assert doc["adaptive"]["late_changes"] == 0  # every h_change reached the other end before its tick
         assert doc["adaptive"]["h_own_s"] == doc["adaptive"]["h_back_s"] == 0.8
         assert not doc["ctl_rejected"].get("bad_h_change") and not doc["ctl_rejected"].get("not_this_run")
+    assert sl["master_in"]["retaken"] > 0 and op["feedback"]["retaken"] > 0  # the raise rewound onto the gap's late copies
     holds = [e for e in sl["events"] if e["kind"] == "hold_entered"]
     assert any(e["detail"].startswith("link_lost") and 200 <= e["n"] <= 210 for e in holds)  # the step's gap
     if clean:

@@ -52,6 +52,9 @@ class _Rx:
     def take(self, k):
         return self.buf.take(k, self.t)
 
+    def retake(self, k):
+        return self.buf.retake(k, self.t)
+
     def drain_late(self):
         return self.buf.drain_late()
 
@@ -85,10 +88,11 @@ def test_a_step_up_is_proposed_sealed_with_the_run_and_switched_at_its_tick():
     assert (ch.direction, ch.d_old, ch.d_new, ch.kind) == ("ms", 1, 16, "raise")
     assert ch.n_switch == ch.n + 1 + 1 + 1  # d_back = 1, one period of slack, ceil(margin / Ts) = 1
     assert end.own.d == 16 and [e["kind"] for e in end.events] == ["h_changed"]
-    # stepwise: one period per tick from n_switch, the take repeating (a repeat is flagged, nothing new)
-    repeats = [n for n, g in enumerate(got) if g[3]]
-    assert repeats == list(range(ch.n_switch, ch.n_switch + 15))
-    assert got[-1][0] is not None and got[-1][0].x_m == 199 - 16  # tracking again at the new d
+    # proposed in the gap (the last take missing): a rewind, at once onto the late copies, not repeats
+    assert ch.rewind and not any(g[3] for g in got)
+    assert got[ch.n_switch][0] is not None and got[ch.n_switch][0].x_m == ch.n_switch - 16
+    assert rx.buf.retaken == 15  # k = n_switch - 16 .. n_switch - 2, the last one taken (missing) at d = 1
+    assert got[-1][0] is not None and got[-1][0].x_m == 199 - 16  # tracking at the new d
 
 
 def test_refusals_echo_and_a_late_agreement():

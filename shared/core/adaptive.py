@@ -97,6 +97,7 @@ class HChange:
     n_switch: int
     kind: str
     reason: str
+    rewind: bool = False  # proposed in a gap: at once, onto the late copies (playout.Retimer.schedule)
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -108,7 +109,8 @@ class HChange:
             raise ValueError("h change: not a table with exactly the fields of HChange")
         ints = ("d_old", "d_new", "n", "n_switch")
         if any(isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] < 0 for k in ints) \
-                or d["direction"] not in DIRECTIONS or not all(isinstance(d[k], str) for k in ("kind", "reason")):
+                or d["direction"] not in DIRECTIONS or not all(isinstance(d[k], str) for k in ("kind", "reason")) \
+                or not isinstance(d["rewind"], bool):
             raise ValueError("h change: bad field types")
         if d["n_switch"] <= d["n"]:
             raise ValueError("h change: n_switch must follow n")
@@ -125,6 +127,7 @@ class Direction:
         self.margin = cfg.margin
         self.pending: HChange | None = None
         self.changes: list[HChange] = []
+        self.missing = False  # the last take found nothing (note_take): a raise now rewinds
 
     @property
     def d(self) -> int:
@@ -139,17 +142,23 @@ class Direction:
         p: Proposal | None = self.dm.propose(n)
         if p is None:
             return None
-        ch = HChange(self.name, p.d_old, p.d_new, n, n + lead, p.kind, p.reason)
+        ch = HChange(self.name, p.d_old, p.d_new, n, n + lead, p.kind, p.reason,
+                     rewind=self.missing and p.d_new > p.d_old)
         self.agree(ch)
         return ch
 
     def agree(self, ch: HChange) -> None:
         """A change this end proposed, or received from the other end: scheduled for its n_switch."""
         self.pending = ch
-        self.retimer.schedule(ch.n_switch, ch.d_new)
+        self.retimer.schedule(ch.n_switch, ch.d_new, ch.rewind)
+
+    def note_take(self, present: bool) -> None:
+        """What this tick's take (or repeat) handed over: a sample, or nothing."""
+        self.missing = not present
 
     def take_index(self, n: int) -> tuple[int, bool, int, HChange | None]:
-        """(k, repeat, d, the change that took effect at this tick or None)."""
+        """(k, repeat, d, the change that took effect at this tick or None); retimer.retake says the k is
+        one consumed before (take its late copy)."""
         k, repeat, d = self.retimer.at(n)
         done = None
         if self.pending is not None and n >= self.pending.n_switch and not self.retimer.pending:

@@ -28,6 +28,8 @@ class ImpairedLink:
         self._by_k: dict[int, tuple[float, np.ndarray]] = {}  # earliest arrival of each k
         self._late: list[tuple[float, int]] = []  # (arrival, k) of samples whose tick has passed
         self._arrivals: list[tuple[float, int, float]] = []  # (arrival, k, delay) not yet drained
+        self._late_vec: dict[int, tuple[float, np.ndarray]] = {}  # missed at their tick: for retake()
+        self.retaken = 0
         self.last_taken = 0
         self.sent = self.taken = self.missing = self.late = self.skipped = 0
 
@@ -65,12 +67,24 @@ class ImpairedLink:
             self.missing += 1
             if got is not None:
                 heapq.heappush(self._late, (got[0], k))
+                self._late_vec[k] = got
+                while len(self._late_vec) > 4096:  # bounded: the oldest go (a dict keeps insertion order)
+                    del self._late_vec[next(iter(self._late_vec))]
         n_late = 0
         while self._late and self._late[0][0] <= t_tick:
             heapq.heappop(self._late)
             n_late += 1
         self.late += n_late
         return out, n_late
+
+    def retake(self, k: int, t_tick: float) -> np.ndarray | None:
+        """A k missed at its own tick, taken again (a rewinding raise of the playout delay): its copy if
+        it has arrived by t_tick (playout.Mailbox.retake)."""
+        got = self._late_vec.pop(k, None)
+        if got is None or got[0] > t_tick + 1e-12:
+            return None
+        self.retaken += 1
+        return got[1]
 
     def _expire(self, k: int) -> None:
         """A k the consumer skipped (a lower playout delay, playout.Retimer): not a take, so its sample,
@@ -79,7 +93,7 @@ class ImpairedLink:
         self.skipped += 1
 
     def stats(self) -> dict:
-        return {"sent": self.sent, "taken": self.taken, "missing": self.missing, "late_arrivals": self.late, "skipped": self.skipped,
+        return {"sent": self.sent, "taken": self.taken, "missing": self.missing, "late_arrivals": self.late, "skipped": self.skipped, "retaken": self.retaken,
                 "impairment": self.imp.stats()}
 
 

@@ -277,6 +277,8 @@ class Mailbox(Generic[S]):
         self.slacks = Stats(stats_window)
         self.last_delay: float | None = None
         self.arrived: list[float] | None = None  # track_arrivals(): delays since the last drain_arrivals()
+        self._late_box: dict[int, tuple[S, float, float]] = {}  # track_arrivals(): late copies, for retake()
+        self.retaken = 0
         self.pushed = self.accepted = self.duplicate = self.stale = self.out_of_window = self.rejected = 0
         self.future_t_send = self.old_t_send = 0
         self.takes = self.taken_ok = self.late = self.lost = self.skipped = self.discarded = 0
@@ -331,6 +333,10 @@ class Mailbox(Generic[S]):
                 slack = self._ring_t[i] - t_arrival
                 self.slacks.add(slack)
                 self._late.append(Late(k, delay, slack))
+                if self.arrived is not None:  # an adaptive playout may retake it (retake())
+                    self._late_box[k] = (sample, t_arrival, delay)
+                    while len(self._late_box) > self.ahead:  # bounded: the oldest go (insertion order)
+                        del self._late_box[next(iter(self._late_box))]
             else:  # _SKIPPED: no tick of its own, not a late take
                 self._ring_state[i] = _SKIPPED_SEEN
         else:
@@ -351,6 +357,17 @@ class Mailbox(Generic[S]):
         an adaptive playout's delay manager (delay_manager.py), drained every tick."""
         if self.arrived is None:
             self.arrived = []
+
+    def retake(self, k: int, t_tick: float) -> Taken[S] | None:
+        """A k taken before and found missing, taken again from its late copy if that has arrived (an
+        adaptive playout's rewinding raise, Retimer.schedule; with track_arrivals only). Not a take: the
+        counters of the first take stand (it stays `late`); `retaken` counts these."""
+        got = self._late_box.pop(k, None)
+        if got is None:
+            return None
+        self.retaken += 1
+        sample, t_arrival, delay = got
+        return Taken(sample, t_arrival, delay, t_tick - t_arrival)
 
     def drain_arrivals(self) -> list[float]:
         out, self.arrived = self.arrived or [], [] if self.arrived is not None else None
@@ -444,6 +461,7 @@ class Mailbox(Generic[S]):
             "lost": self.lost,
             "skipped": self.skipped,
             "discarded": self.discarded,
+            "retaken": self.retaken,
             "depth": self.depth,
             "window": self.window,
             "ahead": self.ahead,
@@ -483,11 +501,17 @@ class Retimer:
         self._moved_at: int | None = None
         self.n_switch: int | None = None
         self.last_k: int | None = None
-        self.repeats = self.skips = 0
+        self.rewind = False   # the scheduled change rewinds (below)
+        self.retake = False   # the last at() hands a k already consumed: take its late copy (Mailbox.retake)
+        self._hw: int | None = None  # the highest k consumed
+        self._rewinding = False  # a rewind in progress: k below _hw are retaken
+        self.repeats = self.skips = self.retakes = 0
 
-    def schedule(self, n_switch: int, d_new: int) -> None:
-        """From tick n_switch on, move d to d_new."""
-        self.n_switch, self.target = int(n_switch), int(d_new)
+    def schedule(self, n_switch: int, d_new: int, rewind: bool = False) -> None:
+        """From tick n_switch on, move d to d_new. rewind (a raise proposed while the consumer was missing
+        its samples, i.e. in a gap): at once, and the k already consumed (missing) are taken again from
+        the copies that arrived late (Mailbox.retake) instead of repeating the missing take."""
+        self.n_switch, self.target, self.rewind = int(n_switch), int(d_new), bool(rewind)
 
     @property
     def pending(self) -> bool:
@@ -495,7 +519,9 @@ class Retimer:
 
     def at(self, n: int) -> tuple[int, bool, int]:
         if self.n_switch is not None and n >= self.n_switch:
-            if self.mode == "at-once":
+            if self.rewind and self.target > self.d:
+                self.d, self._rewinding, self.rewind = self.target, True, False
+            elif self.mode == "at-once":
                 self.d = self.target
             elif self.target > self.d:
                 self.d += 1
@@ -505,10 +531,21 @@ class Retimer:
             if self.d == self.target:
                 self.n_switch = self._moved_at = None
         k = n - self.d
+        self.retake = False
         if self.last_k is not None and k <= self.last_k:
+            if self._rewinding:  # back onto the late copies of the steps it missed
+                self.retake, self.last_k = True, k
+                self.retakes += 1
+                return k, False, self.d
             self.repeats += 1
             return self.last_k, True, self.d
+        if self._rewinding and self._hw is not None and k <= self._hw:  # still below what was consumed before
+            self.retake = True
+            self.retakes += 1
+            self.last_k = k
+            return k, False, self.d
+        self._rewinding = False
         if self.last_k is not None and k > self.last_k + 1:
             self.skips += k - self.last_k - 1
-        self.last_k = k
+        self.last_k = self._hw = k
         return k, False, self.d

@@ -143,9 +143,12 @@ class Loop:
             k, repeat, _d, done = A[name].take_index(n)
             if repeat:
                 got = (self._last[name], 0)
+            elif A[name].retimer.retake:  # a rewinding raise: the late copy of a step missed before
+                got = (self.links[name].retake(k, t) if k > 0 else np.zeros(width), 0)
             else:
                 got = self.links[name].get(k, t) if k > 0 else (np.zeros(width), 0)
-                self._last[name] = got[0]
+            self._last[name] = got[0]
+            A[name].note_take(got[0] is not None)
             if done is not None:
                 from .adaptive import change_event
 

@@ -72,9 +72,11 @@ class AdaptiveEnd:
         if done is not None:
             self.events.append(change_event(done, n, self.Ts))
         if repeat:  # late arrivals are counted at the next take, as offline
+            self.own.note_take(self._last is not None)
             return self._last, math.nan, 0, True
-        vec, delay, late = take_due(self.rx, n, d, state, k=k)
+        vec, delay, late = take_due(self.rx, n, d, state, k=k, retake=self.own.retimer.retake)
         self._last = vec
+        self.own.note_take(vec is not None)
         return vec, delay, late, False
 
     def summary(self) -> dict:

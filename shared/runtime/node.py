@@ -752,20 +752,21 @@ class RoleRun:
         return (cpu1.ru_utime + cpu1.ru_stime) - (self._cpu0.ru_utime + self._cpu0.ru_stime)
 
 
-def take_due(worker: PlayoutWorker, n: int, d: int, state: type[S], k: int | None = None
-             ) -> tuple[S | None, float, int]:
+def take_due(worker: PlayoutWorker, n: int, d: int, state: type[S], k: int | None = None,
+             retake: bool = False) -> tuple[S | None, float, int]:
     """The peer's sample due at tick n (step k = n - d: played out at the constant delay h = d Ts) as
     the core's typed `state` (core/samples.py: MasterState or SlaveState, read by field name from the
     wire sample), its reconstructed one-way delay (NaN when none), and how many samples came late
     since the last tick. Before k = 1: the zero initial conditions both ends know. None: not there
     at its tick (the supervisor conceals, then holds). The operator's and the slave's loops both take
-    their samples here. k: the step to take when an adaptive playout re-times it (default n - d)."""
+    their samples here. k: the step to take when an adaptive playout re-times it (default n - d);
+    retake: that step was missed at its own tick, take its late copy (PlayoutWorker.retake)."""
     j = n - d if k is None else k
     delay = float("nan")
     phys = state._fields[:4]  # the physics; the controller's extras follow (samples.py)
     if j <= 0:
         return state(0.0, 0.0, 0.0, 0.0, (0.0,) * worker.ext_len), delay, len(worker.drain_late())
-    got = worker.take(j)
+    got = worker.retake(j) if retake else worker.take(j)
     if got is None:
         return None, delay, len(worker.drain_late())
     s = got.sample
@@ -964,6 +965,11 @@ class PlayoutWorker:
     def drain_late(self) -> list[Late]:
         with self.lock:
             return self.buf.drain_late()
+
+    def retake(self, k: int) -> Taken | None:
+        """A k missed at its tick, from its late copy (Mailbox.retake: an adaptive playout's rewind)."""
+        with self.lock:
+            return self.buf.retake(k, self.clock())
 
     def drain_arrivals(self) -> list[float]:
         """The delays of the samples that arrived since the last call (Mailbox.track_arrivals)."""
