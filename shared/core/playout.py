@@ -486,7 +486,9 @@ class Retimer:
     skipped (the mailbox discards their samples). at(n) -> (k, repeat, d): the k to take (the one
     taken before, when repeat), and the d in force at n, which the controller is designed for.
     Stepwise, d is always the age n - k of the sample handed over; at once, a repeat hands a sample
-    younger than d (the design predicts beyond the present for those ticks)."""
+    younger than d (the design predicts beyond the present for those ticks). A rewinding raise
+    (schedule(rewind=True), proposed in a gap) goes at once and flags `retake` for the k already
+    consumed: the caller takes their late copies (Mailbox.retake), each of age d."""
 
     def __init__(self, d0: int, mode: str = "stepwise", lower_every: int = 1):
         """lower_every: stepwise, a smaller d moves one period every this many ticks (a larger one:
