@@ -193,3 +193,25 @@ def test_adaptive_h_script_quick(capsys):
     rms = {r.split("|")[2].strip(): float(r.split("|")[4]) for r in rows}
     assert rms["auto (stepwise)"] < rms["max"]  # h comes down over 17.9-20.5 s: 4.5 s at 0.05 s
     assert "delay_beyond_h" not in rows[2]
+
+
+def test_teleop_sim_playout_h_auto(tmp_path, capsys):
+    """`teleop sim --playout-h auto --channel-config` writes a run with the h changes as events; auto
+    without a channel, or with a controller that cannot switch, is refused with what to change (exit 2)."""
+    import json
+
+    from teleop.shared.cli import main
+
+    chan = ROOT / "scenarios" / "adaptive-h" / "step-down.toml"
+    out = tmp_path / "o"
+    assert main(["sim", "--playout-h", "auto", "--channel-config", str(chan), "--duration", "25", "--out", str(out),
+                 "--no-figure", "--no-recording"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    slave = [e["detail"][:24] for e in m["events"] if e["kind"] == "h_changed" and e["role"] == "slave"]
+    # paper-1 starts at h = 1 s: down to what the trace's 0.765 s needs, then, after its step, to 0.05 s
+    assert slave == ["h_ms 1 s -> 0.75 s (d 20", "h_ms 0.75 s -> 0.05 s (d"]
+    assert main(["sim", "--playout-h", "auto", "--duration", "5", "--out", str(out)]) == 2
+    assert "needs --channel-config" in capsys.readouterr().err
+    assert main(["sim", "--playout-h", "auto", "--controller", "pd", "--channel-config", str(chan),
+                 "--duration", "5", "--out", str(out)]) == 2
+    assert "switches the DGPC's design only" in capsys.readouterr().err
