@@ -122,15 +122,17 @@ class OperatorRun(RoleRun):
         if n % 10 == 0 and tracker.has_estimate():
             stale = n < self.own_offset_until or tracker.stepping
             rx.set_clock_offset(-tracker.offset() if stale else best_offset(tracker, self.peer_est))  # rx - tx
+        repeat = False
         if self.ad is None:
             vec, delay, late = take_due(rx, n, self.d, SlaveState)
         else:
-            vec, delay, late, _ = self.ad.take(n, SlaveState)  # a repeat hands the last sample again
+            vec, delay, late, repeat = self.ad.take(n, SlaveState)  # a repeat hands the last sample again
             self.side.sup.events.extend(self.ad.events)
             self.ad.events.clear()
         X_m = self.master.X
         F_h = self.human.force(n, X_m)  # from X_m(n) alone: known before the felt force, as offline
-        out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late, X_m=X_m, F_h=F_h)
+        out = self.side.tick(n, vec, peer_alive=node.peer_alive(self.peers), late=late, X_m=X_m, F_h=F_h,
+                             repeat=repeat)
         F_ef = out.F_e_felt
         tr["x_m"][n], tr["v_m"][n] = X_m
         tr["F_h"][n], tr["F_e_felt"][n], tr["x_int"][n] = F_h, F_ef, self.human.x_int[n]

@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     for kv in a.set:
         key, val = kv.split("=", 1)
-        TUNING[key] = int(val) if key in ("confirm", "up_headroom", "down_hysteresis", "lower_every") else float(val)
+        TUNING[key] = int(val) if key in ("confirm", "up_headroom", "down_hysteresis", "lower_every", "raise_every") else float(val)
     if a.write_traces:
         write_traces()
         return 0

@@ -41,6 +41,7 @@ class PlayoutConfig:
     down_hold_s: float = 1.0
     retime: str = "stepwise"      # "stepwise" (one period per tick) or "at-once"
     lower_every: int = 4          # stepwise: a lower h moves one period every this many ticks
+    raise_every: int = 2          # stepwise: a higher h moves one period every this many ticks
 
     @property
     def auto(self) -> bool:
@@ -60,8 +61,10 @@ class PlayoutConfig:
             or abs(round(h / Ts) * Ts - h) > 1e-9
         if h is not None and not isinstance(h, str) and bad:
             raise ValueError(f"invalid [playout]: h = {h!r} must be a non-negative multiple of Ts = {Ts} s")
-        if isinstance(self.lower_every, bool) or not isinstance(self.lower_every, int) or self.lower_every < 1:
-            raise ValueError(f"invalid [playout]: lower_every = {self.lower_every!r} must be an integer >= 1")
+        for name in ("lower_every", "raise_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"invalid [playout]: {name} = {v!r} must be an integer >= 1")
         if self.retime not in RETIME_MODES:
             raise ValueError(f"invalid [playout]: retime = {self.retime!r}: use one of {', '.join(RETIME_MODES)}")
         self.dm_config().validate(Ts)
@@ -74,13 +77,13 @@ class PlayoutConfig:
         unknown = set(table) - allowed
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
-        for key in ("confirm", "up_headroom", "down_hysteresis", "lower_every"):
+        for key in ("confirm", "up_headroom", "down_hysteresis", "lower_every", "raise_every"):
             if key in table and (isinstance(table[key], bool) or not isinstance(table[key], int)):
                 raise ValueError(f"{where}: {key} = {table[key]!r} must be an integer")
         for key in ("h_min", "h_max", "quantile", "margin", "forget", "interval_s", "down_hold_s", "guard_s"):
             if key in table and (isinstance(table[key], bool) or not isinstance(table[key], int | float)):
                 raise ValueError(f"{where}: {key} = {table[key]!r} must be a number")
-        return cls(**{k: (float(v) if isinstance(v, int) and k not in ("confirm", "up_headroom", "down_hysteresis", "lower_every")
+        return cls(**{k: (float(v) if isinstance(v, int) and k not in ("confirm", "up_headroom", "down_hysteresis", "lower_every", "raise_every")
                           else v) for k, v in table.items()})
 
 
@@ -123,7 +126,7 @@ class Direction:
     def __init__(self, name: str, cfg: PlayoutConfig, Ts: float, d0: int):
         self.name, self.Ts = name, Ts
         self.dm = DelayManager(cfg.dm_config(), Ts, d0)
-        self.retimer = Retimer(self.dm.d, cfg.retime, cfg.lower_every)
+        self.retimer = Retimer(self.dm.d, cfg.retime, cfg.lower_every, cfg.raise_every)
         self.margin = cfg.margin
         self.pending: HChange | None = None
         self.changes: list[HChange] = []

@@ -490,13 +490,15 @@ class Retimer:
     (schedule(rewind=True), proposed in a gap) goes at once and flags `retake` for the k already
     consumed: the caller takes their late copies (Mailbox.retake), each of age d."""
 
-    def __init__(self, d0: int, mode: str = "stepwise", lower_every: int = 1):
-        """lower_every: stepwise, a smaller d moves one period every this many ticks (a larger one:
-        every tick, which is the slave waiting one period per tick)."""
+    def __init__(self, d0: int, mode: str = "stepwise", lower_every: int = 1, raise_every: int = 1):
+        """lower_every, raise_every: stepwise, a smaller (larger) d moves one period every this many ticks
+        (1: every tick; a raise then repeats the take every tick until d is reached)."""
         if mode not in RETIME_MODES:
             raise ValueError(f"retime = {mode!r}: use one of {', '.join(RETIME_MODES)}")
-        if isinstance(lower_every, bool) or not isinstance(lower_every, int) or lower_every < 1:
-            raise ValueError(f"lower_every = {lower_every!r} must be an integer >= 1 (ticks)")
+        for name, v in (("lower_every", lower_every), ("raise_every", raise_every)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} = {v!r} must be an integer >= 1 (ticks)")
+        self.raise_every = raise_every
         self.d = self.target = int(d0)
         self.mode = mode
         self.lower_every = lower_every
@@ -525,8 +527,9 @@ class Retimer:
                 self.d, self._rewinding, self.rewind = self.target, True, False
             elif self.mode == "at-once":
                 self.d = self.target
-            elif self.target > self.d:
+            elif self.target > self.d and (self._moved_at is None or n - self._moved_at >= self.raise_every):
                 self.d += 1
+                self._moved_at = n
             elif self.target < self.d and (self._moved_at is None or n - self._moved_at >= self.lower_every):
                 self.d -= 1
                 self._moved_at = n

@@ -164,9 +164,9 @@ class Loop:
     def step(self, F_h: float) -> tuple[StepOut, float, float]:
         n = self.n
         F_e = self.slave.F_e
-        rep_ms = False
+        rep_ms = rep_sm = False
         if self.adaptive is not None:
-            (ms, late_ms, rep_ms), (ss, late_sm, _) = self._adaptive_takes(n)
+            (ms, late_ms, rep_ms), (ss, late_sm, rep_sm) = self._adaptive_takes(n)
         elif self.links is None:
             ms, late_ms = self.ms_reg[self.d_ms], 0
             ss, late_sm = self.ss_reg[self.d_sm], 0
@@ -178,7 +178,7 @@ class Loop:
             ss, late_sm = self.links["sm"].get(k) if k > 0 else (np.zeros(self.ss_width), 0)
         ss_old = self.ss_reg[self.d_sm + self.d_ms] if self.adaptive is None else None
         sl = self.side.tick(n, ms, self.slave.X, F_e, ss_old, late=late_ms, repeat=rep_ms)
-        opt = self.op.tick(n, ss, late=late_sm, X_m=self.master.X, F_h=F_h)
+        opt = self.op.tick(n, ss, late=late_sm, X_m=self.master.X, F_h=F_h, repeat=rep_sm)
         F_e_felt = opt.F_e_felt
         self.master.step(F_h, F_e_felt)
         self.slave.step(sl.u_s)

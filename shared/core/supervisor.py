@@ -318,8 +318,10 @@ class SlaveSide:
             sup.note_late(n, late)
         prev = sup.state
         state = sup.update(n, sample is not None, peer_alive)
-        if sample is not None:
-            ms = self.conceal.last if repeat else self.conceal.use(sample)
+        if repeat:  # the previous tick's sample again, received or concealed: the timeline does not advance
+            ms = self.conceal.last
+        elif sample is not None:
+            ms = self.conceal.use(sample)
         else:
             # felt at the master over step k-1: F_e(k-1-d_sm) as this slave sent it
             ms = self.conceal.conceal(self._fe_at(n, n - self.d - 1 - self.d_sm))
@@ -414,9 +416,12 @@ class OperatorSide:
         self._F_hold = 0.0  # the force that fades out in HOLD
 
     def tick(self, n: int, sample: SlaveState | np.ndarray | None, peer_alive: bool | None = None,
-             late: int = 0, X_m: np.ndarray | None = None, F_h: float | None = None) -> OperatorTick:
+             late: int = 0, X_m: np.ndarray | None = None, F_h: float | None = None,
+             repeat: bool = False) -> OperatorTick:
         """X_m: the master state now (the operator half's flow; a position-force half ignores it);
-        F_h: the operator's force over this step, when known before the tick (OperatorHalf.expect_F_h)."""
+        F_h: the operator's force over this step, when known before the tick (OperatorHalf.expect_F_h);
+        repeat: the previous tick's sample again (a larger playout delay): a missing one is not
+        extrapolated a step further."""
         if F_h is not None:
             self.half.expect_F_h(F_h)
         if late:
@@ -424,7 +429,9 @@ class OperatorSide:
         prev = self.sup.state
         state = self.sup.update(n, sample is not None, peer_alive)
         if sample is not None:
-            F = self.half.force(n, self.conceal.use(sample), True, X_m)
+            F = self.half.force(n, self.conceal.last if repeat else self.conceal.use(sample), True, X_m)
+        elif repeat and state != HOLD:
+            F = self.half.force(n, self.conceal.last, False, X_m)
         elif state == HOLD:
             if prev != HOLD:
                 self._F_hold = self._F
