@@ -322,8 +322,7 @@ class SlaveSide:
             ms = self.conceal.last
         elif sample is not None:
             ms = self.conceal.use(sample)
-        else:
-            # felt at the master over step k-1: F_e(k-1-d_sm) as this slave sent it
+        else:  # felt at the master over step k-1: F_e(k-1-d_sm) as this slave sent it
             ms = self.conceal.conceal(self._fe_at(n, n - self.d - 1 - self.d_sm))
         x_s, v_s = float(X_s[0]), float(X_s[1])
         if cfg.enabled and state == HOLD:
