@@ -90,7 +90,8 @@ class SlaveRun(RoleRun):
 
     def design(self) -> None:
         # the controller's design takes up to seconds at d = 1000: before readiness, not after the start
-        self.side = make_slave_side(self.node.scen, self.d, self.d_sm)  # supervisor + concealment + controller
+        # supervisor + concealment + controller; with [playout] h = "auto" every d's design, each timed
+        self.side = make_slave_side(self.node.scen, self.d, self.d_sm, clock=time.perf_counter)
 
     def begin(self, start: Start) -> None:
         node, Ts, d = self.node, self.Ts, self.d
@@ -184,7 +185,11 @@ class SlaveRun(RoleRun):
                 "realtime": getattr(node, "realtime", None), "peers": node.liveness.snapshot(),
                 "ctl_rejected": dict(node.ctl_rejected), "status_unreadable": node.status_unreadable,
                 "cpu_s": self.cpu_s(), "gc": self.gc_summary(),
-                "adaptive": self.ad.summary() if self.ad is not None else None}
+                "adaptive": self.ad.summary() | self._design_times() if self.ad is not None else None}
+
+    def _design_times(self) -> dict:
+        ms = list(getattr(self.side.ctrl, "design_ms", {}).values())
+        return {"designs": len(ms), "design_ms_total": float(sum(ms)), "design_ms_max": max(ms, default=0.0)}
 
     def finish(self) -> int:
         node, n_done, st, tr = self.node, self.n_done, self.rx.buf, self.tr

@@ -49,6 +49,9 @@ def test_distributed_step_up_equals_offline(tmp_path):
         assert doc["adaptive"]["late_changes"] == 0  # every h_change reached the other end before its tick
         assert doc["adaptive"]["h_own_s"] == doc["adaptive"]["h_back_s"] == 0.8
         assert not doc["ctl_rejected"].get("bad_h_change") and not doc["ctl_rejected"].get("not_this_run")
+    assert sl["adaptive"]["designs"] == 40 and sl["adaptive"]["design_ms_total"] > 0  # d = 1 .. 40, timed
+    print(f"\nslave: 40 designs in {sl['adaptive']['design_ms_total']:.0f} ms (largest "
+          f"{sl['adaptive']['design_ms_max']:.1f} ms); same-faults difference {s['max_abs_diff_vs_sim_same_faults_m']}")
     assert sl["master_in"]["retaken"] > 0 and op["feedback"]["retaken"] > 0  # the raise rewound onto the gap's late copies
     holds = [e for e in sl["events"] if e["kind"] == "hold_entered"]
     assert any(e["detail"].startswith("link_lost") and 200 <= e["n"] <= 210 for e in holds)  # the step's gap
