@@ -18,8 +18,8 @@ playout) and proposes a new d in whole periods, clamped to [d_min, d_max]:
   delay D is judged as it will be at the switch, D + slope x lead Ts, with slope = the smaller of
   the last two differences of the per-interval *minima*, per second, if > 0 (a ramp gives its rate
   1.5 s after it starts; a step rises in one interval only, and outliers do not move minima: neither
-  is extrapolated; below SLOPE_MIN it is 0), plus `guard_s`. As soon as `confirm` samples of the current or the previous interval need more
-  than d so judged, d is raised to d_req of the largest recent delay projected over 2 lead (until
+  is extrapolated; below SLOPE_MIN it is 0), plus `guard_s`. As soon as `confirm` samples of the
+  current or the previous interval need more than d so judged, d is raised to d_req of the largest recent delay projected over 2 lead (until
   the next change can take effect), never below the quantile's d, plus `up_headroom` periods. A
   single outlier (fewer than `confirm` samples) never raises h, and its interval only weighs
   1 - forget in the histogram.
