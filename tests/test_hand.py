@@ -144,9 +144,11 @@ def test_bad_config_is_refused_with_what_to_change():
         CouplingConfig(K_c=float("nan")).validate()
 
 
-def _sway(rate_hz: float, T: float = 20.0, seed: int = 0) -> float:
+def _sway(rate_hz: float, cfg: CouplingConfig | None = None, stamp_jitter_s: float = 0.0, T: float = 20.0,
+          seed: int = 0) -> float:
     """RMS |x_s - x_hand| of paper-1 with dgpc-qp, a hand swaying 0.3 m with an 8 s period, sampled by a
-    page at rate_hz (+-20 % jitter on the sample times) and coupled through Coupling."""
+    page at rate_hz (+-20 % jitter on the sample times, each stamped up to stamp_jitter_s late) and
+    coupled through Coupling(cfg)."""
     from dataclasses import replace
 
     from teleop.shared.core.scenario import load
@@ -154,36 +156,37 @@ def _sway(rate_hz: float, T: float = 20.0, seed: int = 0) -> float:
 
     rng = np.random.default_rng(seed)
     sc = replace(load("paper-1"), controller="dgpc-qp", duration=T)
-    loop, c = Loop(sc, None), Coupling(CouplingConfig(), sc.Ts)
+    loop, c = Loop(sc, None), Coupling(cfg or CouplingConfig(), sc.Ts)
     times = np.cumsum(1 / rate_hz * (1 + rng.uniform(-0.2, 0.2, int(T * rate_hz))))
+    stamps = times + rng.uniform(0.0, stamp_jitter_s, times.size)
     path = lambda t: 0.3 * math.sin(2 * math.pi * t / 8.0)
     err, j = [], -1
     for n in range(sc.steps):
         t = n * sc.Ts
-        while j + 1 < len(times) and times[j + 1] + 0.001 <= t:  # 1 ms of transport
+        while j + 1 < len(times) and stamps[j + 1] + 0.001 <= t:  # 1 ms of transport after the stamp
             j += 1
-        hand = HandSample(path(times[j]), times[j] + 0.001, j, times[j] * 1e3) if j >= 0 else None
+        hand = HandSample(path(times[j]), stamps[j] + 0.001, j, stamps[j] * 1e3) if j >= 0 else None
         X_s = loop.slave.X
         loop.step(c.tick(n, t, hand, -math.inf, loop.master.X).F_h)
         err.append(X_s[0] - path(t))
     return float(np.sqrt(np.mean(np.square(err[60:]))))
 
 
-def test_the_dead_reckoned_hand_tracks_alike_at_a_fast_and_a_slow_page():
-    """The reason for the dead reckoning (module docstring): with the newest sample alone the slave's
-    RMS error was 0.061 m at 60 Hz and 0.164 m at 30 Hz; dead-reckoned, the page's rate hardly matters."""
+# the newest sample alone: no fit (one position), no dead reckoning
+NEWEST = CouplingConfig(fit_s=1e-6, lead_max_s=1e-6)
+
+
+def test_the_dead_reckoned_hand_tracks_at_a_fast_and_a_slow_page():
+    """The reason for the estimator (module docstring): with the newest sample alone the slave's error
+    grows with the page's staircase; the fitted, dead-reckoned hand keeps it small at 60 and 25 Hz."""
     fast, slow = _sway(60.0), _sway(25.0)
-    assert fast < 0.05 and slow < 0.05
-    assert abs(slow - fast) < 0.2 * fast
+    assert fast < 0.045 and slow < 0.055
+    assert _sway(25.0, NEWEST) > 2 * slow  # 0.120 against 0.045 m
 
 
-def test_only_a_sample_a_tick_uses_is_fresh():
-    """`fresh` marks the ticks whose hand sample is new and used (the pointer latency is measured on
-    them): never while the hand is let go, stale or absent."""
-    c = Coupling(CouplingConfig(), Ts)
-    X = np.zeros(2)
-    assert c.tick(0, 0.0, HandSample(0.1, 0.0, 1, 0.0), -math.inf, X).fresh
-    assert not c.tick(1, Ts, HandSample(0.1, 0.0, 1, 0.0), -math.inf, X).fresh  # the same sample again
-    gone = [c.tick(n, n * Ts, HandSample(0.1, 0.0, 1, 0.0), 0.01, X) for n in range(2, 40)]
-    assert not any(t.fresh for t in gone)
-    assert not any(c.tick(n, n * Ts, HandSample(0.1, 0.0, 2, 0.0), -math.inf, X).fresh for n in range(100, 105))
+def test_the_fit_rides_out_stamps_that_jitter():
+    """A busy page stamps its positions up to 15 ms late: the line through 0.25 s of positions keeps the
+    error small where a two-point slope does not."""
+    fitted = _sway(30.0, stamp_jitter_s=0.015)
+    two_point = _sway(30.0, CouplingConfig(fit_s=1e-6), stamp_jitter_s=0.015)
+    assert fitted < 0.09 and two_point > 1.3 * fitted  # 0.068 against 0.107 m

@@ -31,8 +31,11 @@ class ImpairedLink:
         self.d, self.Ts = d, Ts
         self._by_k: dict[int, tuple[float, np.ndarray]] = {}  # earliest arrival of each k
         self._late: list[tuple[float, int]] = []  # (arrival, k) of samples whose tick has passed
+        self._arrivals: list[tuple[float, int, float]] = []  # (arrival, k, delay) not yet drained
+        self._late_vec: dict[int, tuple[float, np.ndarray]] = {}  # missed at their tick: for retake()
+        self.retaken = 0
         self.last_taken = 0
-        self.sent = self.taken = self.missing = self.late = 0
+        self.sent = self.taken = self.missing = self.late = self.skipped = 0
 
     def put(self, k: int, vec: np.ndarray) -> None:
         t_send = (k - 1) * self.Ts
@@ -40,11 +43,22 @@ class ImpairedLink:
         times = self.imp.process(k, t_send, t_send)
         if times:
             self._by_k[k] = (min(times), np.asarray(vec, float).copy())
+            heapq.heappush(self._arrivals, (min(times), k, min(times) - t_send))
 
-    def get(self, k: int) -> tuple[np.ndarray | None, int]:
+    def drain_delays(self, t: float) -> list[float]:
+        """The one-way delays of the samples (first copies) that arrived by receiver time t and were
+        not drained before, in arrival order: what the receiver's playout measures (the delay manager's input)."""
+        out = []
+        while self._arrivals and self._arrivals[0][0] <= t + 1e-12:
+            out.append(heapq.heappop(self._arrivals)[2])
+        return out
+
+    def get(self, k: int, t_tick: float | None = None) -> tuple[np.ndarray | None, int]:
         """(the sample of state k if it is there at its tick, else None; late arrivals since the
-        last call: samples that arrived after their own tick, by now)."""
-        t_tick = (k + self.d) * self.Ts
+        last call: samples that arrived after their own tick, by now). t_tick: the receiver's tick
+        (default: tick k + d, the constant playout)."""
+        if t_tick is None:
+            t_tick = (k + self.d) * self.Ts
         for kk in range(self.last_taken + 1, k):  # skipped ticks: gone
             self._expire(kk)
         self.last_taken = max(self.last_taken, k)
@@ -57,6 +71,9 @@ class ImpairedLink:
             self.missing += 1
             if got is not None:
                 heapq.heappush(self._late, (got[0], k))
+                self._late_vec[k] = got
+                while len(self._late_vec) > 4096:  # bounded: the oldest go (a dict keeps insertion order)
+                    del self._late_vec[next(iter(self._late_vec))]
         n_late = 0
         while self._late and self._late[0][0] <= t_tick:
             heapq.heappop(self._late)
@@ -64,13 +81,23 @@ class ImpairedLink:
         self.late += n_late
         return out, n_late
 
+    def retake(self, k: int, t_tick: float) -> np.ndarray | None:
+        """A k missed at its own tick, taken again (a rewinding raise of the playout delay): its copy if
+        it has arrived by t_tick (playout.Mailbox.retake)."""
+        got = self._late_vec.pop(k, None)
+        if got is None or got[0] > t_tick + 1e-12:
+            return None
+        self.retaken += 1
+        return got[1]
+
     def _expire(self, k: int) -> None:
-        got = self._by_k.pop(k, None)
-        if got is not None:
-            heapq.heappush(self._late, (got[0], k))
+        """A k the consumer skipped (a lower playout delay, playout.Retimer): not a take, so its sample,
+        arrived or not, is discarded and never late (playout.Mailbox's `skipped`)."""
+        self._by_k.pop(k, None)
+        self.skipped += 1
 
     def stats(self) -> dict:
-        return {"sent": self.sent, "taken": self.taken, "missing": self.missing, "late_arrivals": self.late,
+        return {"sent": self.sent, "taken": self.taken, "missing": self.missing, "late_arrivals": self.late, "skipped": self.skipped, "retaken": self.retaken,
                 "impairment": self.imp.stats()}
 
 

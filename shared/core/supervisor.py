@@ -279,6 +279,19 @@ class SlaveSide:
         self.d_sm = d_sm
         self._fe = deque([0.0] * (self.d + d_sm + 2), maxlen=self.d + d_sm + 2)
 
+    def retime(self, d: int, d_sm: int, reserve: int = 0) -> None:
+        """The playout delays from this tick on (issue 22: an agreed switch of h_ms or h_sm): the
+        concealment's felt force, the master prediction and a rejoin in progress use them. reserve:
+        keep this many F_e (at least d + d_sm + 2), so that a later, larger d finds its history."""
+        need = max(d + d_sm + 2, reserve)
+        if need > (self._fe.maxlen or 0):
+            self._fe = deque(self._fe, maxlen=need)
+        if d != self.d:
+            self.pred = MasterPredictor(self.model, self.Ts, d)
+            if self.blend is not None:
+                self.blend.Ad_pow = np.linalg.matrix_power(self.blend.A, d)
+        self.d, self.d_sm = d, d_sm
+
     def _fe_at(self, n: int, i: int) -> float:
         """F_e(i) from the ring (i < n); zero before the start."""
         back = n - 1 - i
@@ -294,9 +307,10 @@ class SlaveSide:
 
     def tick(self, n: int, sample: MasterState | np.ndarray | None, X_s: np.ndarray, F_e: float,
              ss_old: SlaveState | np.ndarray | None = None, peer_alive: bool | None = None,
-             late: int = 0) -> SlaveTick:
+             late: int = 0, repeat: bool = False) -> SlaveTick:
         """sample: the master sample due (a vector in MasterState's order will do), None when missing;
-        ss_old: the slave sample the operator placement's controller sees."""
+        ss_old: the slave sample the operator placement's controller sees; repeat: the sample is the
+        previous tick's again (a larger playout delay: the slave waits), not a new one."""
         sup, cfg = self.sup, self.cfg
         if ss_old is not None:
             ss_old = SlaveState.of(ss_old)
@@ -304,10 +318,11 @@ class SlaveSide:
             sup.note_late(n, late)
         prev = sup.state
         state = sup.update(n, sample is not None, peer_alive)
-        if sample is not None:
+        if repeat:  # the previous tick's sample again, received or concealed: the timeline does not advance
+            ms = self.conceal.last
+        elif sample is not None:
             ms = self.conceal.use(sample)
-        else:
-            # felt at the master over step k-1: F_e(k-1-d_sm) as this slave sent it
+        else:  # felt at the master over step k-1: F_e(k-1-d_sm) as this slave sent it
             ms = self.conceal.conceal(self._fe_at(n, n - self.d - 1 - self.d_sm))
         x_s, v_s = float(X_s[0]), float(X_s[1])
         if cfg.enabled and state == HOLD:
@@ -400,9 +415,12 @@ class OperatorSide:
         self._F_hold = 0.0  # the force that fades out in HOLD
 
     def tick(self, n: int, sample: SlaveState | np.ndarray | None, peer_alive: bool | None = None,
-             late: int = 0, X_m: np.ndarray | None = None, F_h: float | None = None) -> OperatorTick:
+             late: int = 0, X_m: np.ndarray | None = None, F_h: float | None = None,
+             repeat: bool = False) -> OperatorTick:
         """X_m: the master state now (the operator half's flow; a position-force half ignores it);
-        F_h: the operator's force over this step, when known before the tick (OperatorHalf.expect_F_h)."""
+        F_h: the operator's force over this step, when known before the tick (OperatorHalf.expect_F_h);
+        repeat: the previous tick's sample again (a larger playout delay): a missing one is not
+        extrapolated a step further."""
         if F_h is not None:
             self.half.expect_F_h(F_h)
         if late:
@@ -410,7 +428,9 @@ class OperatorSide:
         prev = self.sup.state
         state = self.sup.update(n, sample is not None, peer_alive)
         if sample is not None:
-            F = self.half.force(n, self.conceal.use(sample), True, X_m)
+            F = self.half.force(n, self.conceal.last if repeat else self.conceal.use(sample), True, X_m)
+        elif repeat and state != HOLD:
+            F = self.half.force(n, self.conceal.last, False, X_m)
         elif state == HOLD:
             if prev != HOLD:
                 self._F_hold = self._F
