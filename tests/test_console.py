@@ -50,6 +50,14 @@ async def _recv_type(ws, kind: str, timeout: float = 5.0) -> dict:
             return m
 
 
+async def _until(cond, timeout: float = 10.0) -> None:
+    for _ in range(int(timeout / 0.02)):
+        if cond():
+            return
+        await asyncio.sleep(0.02)
+    raise AssertionError("condition not met in time")
+
+
 async def _settle(server: ConsoleServer, key: str, want: int, timeout: float = 5.0) -> None:
     for _ in range(int(timeout / 0.02)):
         if server.refused[key] >= want:
@@ -84,9 +92,9 @@ def test_roles_hand_and_every_refusal_counted(server):
             await b.send(json.dumps({"type": "claim"}))  # the first page holds the hand: refused
             await a.send(json.dumps({"type": "net", "dir": "sm", "delay_s": 2.0, "jitter_s": 0.1, "loss": 0.05}))
             await _settle(server, "claim_refused", 1)
-            await asyncio.sleep(0.2)
-            return
+            await _until(lambda: server.nets)  # a's messages are handled in order: the last one is in
     asyncio.run(go())
+    asyncio.run(_until(lambda: math.isfinite(server.letgo_t)))  # the server saw the page close
     r = server.refused
     assert server.hand is not None and server.hand.x == 0.25  # the view-only page's hand never got in
     assert r["not_in_control"] == 1 and r["binary"] == 1 and r["oversized"] == 1
@@ -97,18 +105,25 @@ def test_roles_hand_and_every_refusal_counted(server):
 
 
 def test_a_flood_is_cut_and_the_page_stays_connected(server):
+    """2000 hand samples at once: the bucket lets BURST through and RATE_HZ after that, the rest is
+    counted as a flood; every message is accounted for, and the page is still connected after it."""
+    import time
+
+    from teleop.operator.console import BURST, RATE_HZ
+
     async def go():
         async with connect(_ws(server.url)) as a:
             await _recv_type(a, "hello")
+            t0 = time.monotonic()
             for i in range(2000):
                 await a.send(json.dumps({"type": "hand", "seq": i + 1, "x": 0.1, "ts": 0.0}))
-            await _settle(server, "flood", 1)
-            await asyncio.sleep(0.1)
-            await a.send(json.dumps({"type": "letgo"}))
-            await asyncio.sleep(0.1)
-            return server.refused["flood"], server.accepted
-    flood, accepted = asyncio.run(go())
-    assert flood > 1000 and 120 <= accepted < 900  # the burst and the sustained rate over the send time
+            await _until(lambda: server.refused["flood"] + server.accepted == 2000)
+            elapsed = time.monotonic() - t0
+            await a.send(json.dumps({"type": "letgo"}))  # still connected, still heard
+            await _until(lambda: server.refused["flood"] + server.accepted == 2001)
+            return server.refused["flood"], server.accepted, elapsed
+    flood, accepted, elapsed = asyncio.run(go())
+    assert flood > 0 and BURST <= accepted <= BURST + RATE_HZ * (elapsed + 0.1) + 1, (flood, accepted, elapsed)
 
 
 def test_claim_after_the_hand_is_free_and_states_reach_both_pages(server):
@@ -123,7 +138,7 @@ def test_claim_after_the_hand_is_free_and_states_reach_both_pages(server):
             assert (await _recv_type(b, "role"))["role"] == "control"
             assert (await _recv_type(a, "role"))["role"] == "view"
             await b.send(json.dumps({"type": "stop"}))
-            await asyncio.sleep(0.2)
+            await _until(lambda: server.stops)
     asyncio.run(go())
     assert server.stops == [1]
 
@@ -258,3 +273,38 @@ def test_the_console_over_tls_with_a_token(tmp_path):
         assert s.refused["bad_token"] >= 2
     finally:
         s.close()
+
+
+# ---- the front door: teleop run --console / teleop console ---------------------------------------
+
+def _run_args(*argv: str):
+    import argparse
+
+    from teleop.shared.commands.orchestrate import add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_run_console_front_door():
+    from pathlib import Path
+
+    from teleop.shared.commands.orchestrate import _child_cmd, check_inputs
+
+    a = _run_args("--console")
+    check_inputs(a)
+    # a run until stopped (at most an hour), holds allowed, the DGPC that plans within the limits
+    assert a.duration == 3600.0 and a.allow_hold and a.controller == "dgpc-qp"
+    a.viewer_web_url = "http://127.0.0.1:9/?url=x"
+    cmd = _child_cmd("operator", a, "tcp/127.0.0.1:1", "n", Path("."), "r", None)
+    i = cmd.index("--console-port")
+    assert "--console" in cmd and cmd[i + 1] == "8770" and cmd[cmd.index("--viewer-url") + 1] == a.viewer_web_url
+    assert "--console" not in _child_cmd("slave", a, "tcp/127.0.0.1:1", "n", Path("."), "r", None)
+    b = _run_args("--console", "--controller", "dgpc")  # asked for: kept
+    check_inputs(b)
+    assert b.controller == "dgpc"
+    for argv, why in ((("--console", "--force-csv", "f.csv"), "exclude"),
+                      (("--console", "--console-bind", "0.0.0.0"), "TLS")):
+        with pytest.raises(ValueError, match=why):
+            check_inputs(_run_args(*argv))
