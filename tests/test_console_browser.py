@@ -173,3 +173,56 @@ def _check_results(out: Path, drive: dict) -> None:
     doc = json.loads(r.stdout)
     assert doc["live_changes"] == 1 and doc["max_abs_diff_x_s_m"] <= 1e-9, doc
     assert (out / "force.csv").exists()
+
+
+def test_the_page_runs_in_firefox(tmp_path: Path) -> None:
+    """The console page in the other engine (Firefox ESR, headless): it connects, takes the states
+    and draws them (its `drawn` reports reach the server), with nothing refused. Playwright drives only
+    its own Firefox build, so this is Firefox's own headless screenshot mode on a server fed states."""
+    import threading
+
+    from teleop.operator.console import ConsoleServer
+    from teleop.shared.core.hand import CouplingConfig
+
+    ff = shutil.which("firefox-esr") or shutil.which("firefox")
+    if ff is None:
+        env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+        subprocess.run(["apt-get", "install", "-y", "-q", "firefox-esr"], check=True, capture_output=True, env=env,
+                       timeout=1200)
+        ff = shutil.which("firefox-esr")
+    net = {"delay_s": 1.0, "jitter_s": 0.0, "loss": 0.0}
+    hello = {"rail": [-1.5, 1.5], "K_c": 100, "B_c": 10, "F_max": 20, "u_max": 10, "stale_s": 1.5, "fade_s": 0.5,
+             "key_speed": 0.5, "Ts": 0.05, "viewer_url": None, "net": {"ms": net, "sm": net},
+             "net_limits": {"delay_s": [0, 5], "jitter_s": [0, 1], "loss": [0, 0.9]}, "net_control": True,
+             "env": {"K_e": 0.1, "x_e": 0.0}, "controller": "dgpc-qp", "duration_s": None}
+    srv = ConsoleServer(CouplingConfig(), hello, port=0)
+    url = srv.start()
+    done = threading.Event()
+
+    def feed() -> None:
+        n = 0
+        while not done.wait(0.05):
+            x = 0.4 * math.sin(n * 0.05)
+            srv.publish({"type": "state", "n": n, "t": n * 0.05, "t_wall": time.time(), "x_m": x, "v_m": 0.0,
+                         "x_hand": x + 0.05, "F_h": 5.0, "F_felt": 0.04, "x_s": 0.9 * x, "F_e": 0.04, "u_s": 3.0,
+                         "u_sat": False, "hand": "held", "sup": "TRACKING", "net": {"ms": net, "sm": net},
+                         "ended": False})
+            n += 1
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        env = dict(os.environ, HOME=str(tmp_path), MOZ_HEADLESS="1")
+        r = subprocess.run([ff, "--headless", "--window-size=1400,1000", "--screenshot", str(tmp_path / "ff.png"), url],
+                           check=False, capture_output=True, text=True, timeout=180, env=env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        deadline = time.time() + 5
+        while srv.drawn is None and time.time() < deadline:
+            time.sleep(0.1)
+    finally:
+        done.set()
+        th.join(5)
+        srv.close()
+    assert srv.pages >= 1 and srv.drawn is not None and srv.draw_latency_ms.n >= 1
+    assert not any(srv.refused.values()), srv.refused
+    assert (tmp_path / "ff.png").stat().st_size > 10_000
