@@ -404,10 +404,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=_cmd_bench)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, platform: str = sys.platform) -> int:
     import faulthandler
     import signal
 
+    if not platform.startswith("linux"):  # CPU affinity, SCHED_FIFO, network namespaces: one line, no traceback
+        print(f"teleop: runs on Linux only (this is {platform}); use a Linux machine, VM or container", file=sys.stderr)
+        return 2
     with contextlib.suppress(io.UnsupportedOperation, ValueError, AttributeError):  # no real stderr (tests)
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` dumps every thread's stack
     parser = build_parser()

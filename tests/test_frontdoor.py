@@ -175,3 +175,11 @@ def test_run_with_force_csv_in_a_fresh_folder(tmp_path):
                         capture_output=True, text=True, timeout=60, check=False)
     assert r2.returncode == 0, r2.stderr
     assert [ln for ln in r2.stderr.splitlines() if ln.strip()] == [warns[0].replace("teleop run", "teleop sim")]
+
+
+def test_another_platform_is_one_line_not_a_traceback(capsys):
+    from teleop.shared.cli import main
+
+    assert main(["sim", "--scenario", "paper-1"], platform="darwin") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Linux only" in err and "darwin" in err

@@ -203,15 +203,15 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
     assert "unknown scenario" in capsys.readouterr().err
 
 
-def test_readme_results_table_is_what_the_simulator_gives(results):
-    """The README's rows (one per placement and scenario) against `teleop sim`'s metrics, and the
+def test_the_results_table_is_what_the_simulator_gives(results):
+    """docs/results.md's rows (one per placement and scenario) against `teleop sim`'s metrics, and the
     stability map's CSV (docs/placement.md) at the named scenarios against their poles."""
     import csv
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     rows = {}
-    for line in (root / "README.md").read_text().splitlines():
+    for line in (root / "docs" / "results.md").read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 9 and cells[0] in results:
             rows[cells[0]] = cells
