@@ -25,7 +25,7 @@ from ..shared.runtime.node import (
     run_role,
     sample_publisher,
 )
-from ..shared.runtime.rt import GcPauses, prepare_loop
+from ..shared.runtime.rt import GcPauses, SenderToMonotonic, prepare_loop, wall_minus_monotonic
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,7 +48,13 @@ class Direction(SubscribedWorker):
     waiting for their release are a heap keyed by release time, popped in order, never rescanned; a
     sample is refused in O(1) before it draws anything from the impairment streams when its t_send
     (in channel time) is more than MAX_FUTURE_S ahead (`future_t_send`) or the heap holds `cap`
-    copies (`pending_full`); both are counted in `rejected_reasons`."""
+    copies (`pending_full`); both are counted in `rejected_reasons`.
+
+    Channel time is this host's monotonic clock: the samples keep their senders' wall-clock stamps,
+    and the impairments map t_send into monotonic time with `SenderToMonotonic` (the tracker's wall
+    offset minus this host's wall - monotonic), so every release is scheduled, waited for and measured
+    on the monotonic clock, and a step of this host's wall clock neither bursts nor stalls the
+    forwards (docs/liveness-and-clocks.md)."""
 
     RECENT = 100_000
     ERRORS_KEEP = 1000
@@ -72,11 +78,12 @@ class Direction(SubscribedWorker):
         self.dropped_k: deque[int] = deque(maxlen=self.RECENT)
         self.duplicated_k: deque[int] = deque(maxlen=self.RECENT)
         self.tracker = ClockTracker(node.session, node.keys.clock(sender))
+        self.to_mono = SenderToMonotonic()
         self.pub = sample_publisher(node.session, dst)
         self._start(node.session, src, f"channel:{name}")
 
     def _on_sample(self, sample: Any) -> None:
-        t_arr = time.time()
+        t_arr = time.monotonic()
         payload = sample.payload.to_bytes()
         msg = self.decoder(payload)
         if msg is None:
@@ -106,13 +113,13 @@ class Direction(SubscribedWorker):
     def _run(self) -> None:
         while True:
             with self.cv:
-                while not self._stop and not (self.heap and self.heap[0][0] <= time.time()):
-                    timeout = min(self.heap[0][0] - time.time(), 0.5) if self.heap else 0.5
+                while not self._stop and not (self.heap and self.heap[0][0] <= time.monotonic()):
+                    timeout = min(self.heap[0][0] - time.monotonic(), 0.5) if self.heap else 0.5
                     self.cv.wait(max(timeout, 0.0))
                 if self._stop:
                     return
                 t, _, payload, k, t_send_local = heapq.heappop(self.heap)
-                now = time.time()
+                now = time.monotonic()
                 self._record(k, now - t, now - t_send_local)
             # a put can block (congestion control BLOCK): never with the lock the callback needs
             self.pub.put(payload)
@@ -126,7 +133,9 @@ class Direction(SubscribedWorker):
 
     def update_offset(self) -> None:
         if self.tracker.has_estimate():
-            off = -self.tracker.offset()  # channel - sender
+            d, _ = wall_minus_monotonic()
+            # channel monotonic - sender wall: the tracker's channel wall - sender wall, minus d
+            off = self.to_mono.update(-self.tracker.offset(), d, time.monotonic())
             with self.cv:
                 self.imp.set_clock_offset(off)
 
@@ -143,6 +152,7 @@ class Direction(SubscribedWorker):
             s["pending"] = len(self.heap)
             s["pending_max"] = self.pending_max
             s["pending_cap"] = self.cap
+            s["local_clock_steps_held"] = self.to_mono.holds
             if per_k:
                 dropped, duplicated = list(self.dropped_k), list(self.duplicated_k)
                 applied = self.applied_by_k.items()  # sorted by k
@@ -179,7 +189,9 @@ def _run(node: Node) -> int:
     max_delay = max(c.delay_s for c in cfg.values()) + 1.0
     # the end and the outage windows follow from the epoch, so a channel started after it (restarted,
     # or by hand) rejoins the running session: the leader republishes the start every 0.5 s
-    end = epoch_local + steps * scen.Ts + max_delay + 0.5
+    # the loop below runs on the monotonic clock (a wall step here must not end or stretch the run)
+    epoch_mono = epoch_local - wall_minus_monotonic()[0]
+    end = epoch_mono + steps * scen.Ts + max_delay + 0.5
     sender = {"ms": "operator", "sm": "slave"}
     node.journal_start(", ".join(f"{k}: delay {c.delay_s * 1e3:g} ms, clock offset {dirs[k].tracker.offset() * 1e3:+.2f} ms "
                                  f"to the {sender[k]}" for k, c in cfg.items()))
@@ -197,10 +209,10 @@ def _run(node: Node) -> int:
                 "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
                 "gc": gc_pauses.summary(epoch_local)}
 
-    while not node.stop.wait(0.25) and time.time() < end:
+    while not node.stop.wait(0.25) and time.monotonic() < end:
         for d in dirs.values():
             d.update_offset()
-        n = int((time.time() - epoch_local) / scen.Ts)
+        n = int((time.monotonic() - epoch_mono) / scen.Ts)
         if 0 <= n < steps:  # after the last step only the in-flight samples are forwarded
             node.log(n, _telemetry(dirs))
         node.publish_status(state="running", **{f"{k}_forwarded": d.imp.forwarded for k, d in dirs.items()})

@@ -109,7 +109,7 @@ def test_the_channel_wakes_its_forwarder_only_when_the_earliest_release_moves() 
     d.decoder = Decoder()
     d.imp = Impairment(ImpairmentConfig(delay_s=0.02), seed=1)
     d.cv = _CountingCondition()
-    now = time.time()
+    now = time.monotonic()  # channel time (offset 0: the sender's stamps are in it too)
 
     def arrive(k: int, t_send: float) -> None:
         payload = encode(MasterSample(seq=k, k=k, t_send=t_send, x_m=0.0, v_m=0.0, F_h=0.0, F_e_felt=0.0))

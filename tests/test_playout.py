@@ -499,7 +499,7 @@ def test_channel_direction_puts_without_holding_its_lock():
     d.pub = types.SimpleNamespace(put=blocking_put)
     d.tracker = types.SimpleNamespace(close=lambda: None)
     d._start(FakeSession(), "src", "channel:test")
-    t0 = time.time()
+    t0 = time.monotonic()  # channel time is the monotonic clock
     with d.cv:
         heapq.heappush(d.heap, (t0, 1, b"sample-7", 7, t0 - 0.25))
         d.cv.notify()

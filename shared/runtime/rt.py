@@ -248,6 +248,41 @@ class WallWatch:
         return None
 
 
+class SenderToMonotonic:
+    """The map from a peer's wall clock to this process's monotonic clock, for scheduling on the
+    monotonic clock what a peer stamped with its wall clock (pure: readings in, offset out).
+
+    q = local monotonic - sender wall = o - d, from the clock tracker's o = local wall - sender wall
+    and d = local wall - local monotonic (`wall_minus_monotonic`). A step of the local wall clock moves
+    d at once but o only when the tracker re-bases (about 0.25 s later): in between q would be off by
+    the whole step. So when d moved by more than `threshold_s` since the last accepted reading and q
+    disagrees with the last accepted q by more than `threshold_s`, the last q is held (`holds` counts
+    the episodes) until the tracker's re-based o agrees again, or at most `hold_max_s`. A step of the
+    sender's clock does not move d: the new q is taken as soon as the tracker has it."""
+
+    def __init__(self, threshold_s: float = 0.005, hold_max_s: float = 5.0):
+        self.threshold_s = threshold_s
+        self.hold_max_s = hold_max_s
+        self.q: float | None = None
+        self._d = 0.0
+        self._held_since: float | None = None
+        self.holds = 0
+        self.held_too_long = 0
+
+    def update(self, o: float, d: float, mono: float) -> float:
+        q = o - d
+        if self.q is None or abs(q - self.q) <= self.threshold_s or abs(d - self._d) <= self.threshold_s:
+            self.q, self._d, self._held_since = q, d, None
+            return q
+        if self._held_since is None:
+            self._held_since = mono
+            self.holds += 1
+        elif mono - self._held_since > self.hold_max_s:
+            self.held_too_long += 1
+            self.q, self._d, self._held_since = q, d, None
+        return self.q
+
+
 class Ticker:
     """Absolute deadlines on the monotonic clock.
 
