@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import msgpack
 import numpy as np
 
 from ..shared.core import human
@@ -16,16 +15,19 @@ from ..shared.core.sim import MasterStation, controller_spec, make_operator_side
 from ..shared.core.supervisor import HOLD, STATE_CODE, OperatorTick
 from ..shared.runtime.node import ClockTracker, Node, RoleRun, Start, add_common_args, run_role, take_due
 from ..shared.runtime.rt import Ticker
+from ..shared.runtime.status import StatusReader
 
 
 class PeerEstimate:
     """The slave's own estimate of (operator - slave), from its status messages. The pair is one
     attribute, replaced whole by the subscriber's thread: the loop never reads an offset with the
-    bound of another message. Unreadable status messages are counted, not raised."""
+    bound of another message. Unreadable status messages are counted, not raised; in a sealed run
+    only the slave's sealed status is read (`reader`: a forged estimate is refused and counted)."""
 
-    def __init__(self) -> None:
+    def __init__(self, reader: StatusReader | None = None) -> None:
         self.pair: tuple[float | None, float] = (None, float("inf"))
         self.bad = 0
+        self.reader = reader or StatusReader(None, "")
 
     @property
     def offset(self) -> float | None:
@@ -36,8 +38,11 @@ class PeerEstimate:
         return self.pair[1]
 
     def on_status(self, sample: object) -> None:
+        m = self.reader.read(sample)
+        if m is None:
+            self.bad += 1
+            return
         try:
-            m = msgpack.unpackb(sample.payload.to_bytes())  # type: ignore[attr-defined]
             if m.get("clock_offset") is not None and m.get("clock_bound") is not None:
                 self.pair = (float(m["clock_offset"]), float(m["clock_bound"]))
         except Exception:  # noqa: BLE001 - a peer's status is advisory; counted in the result
@@ -78,7 +83,7 @@ class OperatorRun(RoleRun):
         args, keys = node.args, node.keys
         super().__init__(node, keys.sm_rx, SlaveSample, keys.ms_tx, "slave", node.scen.delay_sm,
                          ext_len=len(controller_spec(node.scen).sm_ext))
-        self.peer_est = PeerEstimate()
+        self.peer_est = PeerEstimate(StatusReader(node.auth, keys.name))
         peer_sub = node.session.declare_subscriber(keys.status("slave"), self.peer_est.on_status)
         node.on_close(peer_sub.undeclare)
         node.open_telemetry()
@@ -157,12 +162,13 @@ class OperatorRun(RoleRun):
                 "epoch": self.start.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(defer),
                 "feedback": self.rx.stats(defer), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
                 "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
-                               "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
+                               "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad,
+                               "slave_status_refused": peer_est.reader.counts()},
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
                 "force": node.scen.force.name, "operator_model": node.scen.operator.model,
                 "motion": node.scen.operator.motion if node.scen.operator.model == "arm" else None, "realtime": getattr(node, "realtime", None),
                 "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
-                "status_unreadable": node.status_unreadable,
+                "status_unreadable": node.status_unreadable, "status_refused": node.status_reader.counts(),
                 "cpu_s": self.cpu_s(), "gc": self.gc_summary()}
 
     def finish(self) -> int:

@@ -155,6 +155,7 @@ class SlaveRun(RoleRun):
                 "limits": {"u_max_N": scen.limits.u_max_N, "du_max_N_per_s": scen.limits.du_max_N_per_s},
                 "realtime": getattr(node, "realtime", None), "peers": node.liveness.snapshot(),
                 "ctl_rejected": dict(node.ctl_rejected), "status_unreadable": node.status_unreadable,
+                "status_refused": node.status_reader.counts(),
                 "cpu_s": self.cpu_s(), "gc": self.gc_summary()}
 
     def finish(self) -> int:

@@ -361,12 +361,19 @@ def test_control_messages_only_the_leaders_start_and_stop_are_obeyed():
     def ctl(msg: dict, auth=ring) -> bytes:
         return _ctl_bytes(keys, msg, auth)
 
-    start = {"cmd": "start", "epoch": time.time() + 0.5, "steps": 100, "leader": "orchestrator", "nonce": nonce}
+    start = {"cmd": "start", "epoch": time.time() + 0.5, "steps": 100, "leader": "orchestrator", "nonce": nonce,
+             "t": time.time()}
     for role in ("slave", "operator"):
         n = _node(role, ring)
         assert n._ctl(ctl({"cmd": "stop"}, auth=None)) == "unsigned"  # the attack of the table
         assert n._ctl(ctl(start, auth=SampleAuth(bytes(32)))) == "bad_mac"  # another key
         assert n._ctl(ctl(start | {"epoch": time.time() - 3600})) == "stale_start"  # an old run's start
+        # a copy of this run's start put 11 s ago (a replay: the leader puts a fresh one every 0.5 s),
+        # one put 11 s ahead of this clock, a sealed one without its time: outside START_WINDOW_S
+        assert n._ctl(ctl(start | {"t": time.time() - 11.0})) == "stale_start"
+        assert n._ctl(ctl(start | {"t": time.time() + 11.0})) == "stale_start"
+        assert n._ctl(ctl({k: v for k, v in start.items() if k != "t"})) == "stale_start"
+        assert n._ctl(ctl(start | {"t": "now"})) == "stale_start"
         assert n._ctl(ctl(start | {"nonce": b"short"})) == "bad_nonce"
         assert n._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce})) == "not_this_run"  # no start
         assert n._ctl(ctl(start)) is None and n._start.nonce == nonce and n._tx_seal is not None
@@ -378,9 +385,14 @@ def test_control_messages_only_the_leaders_start_and_stop_are_obeyed():
     ch = _node("channel", None)  # keyless: reads the sealed start, cannot verify a sealed stop
     assert ch._ctl(ctl(start)) is None and ch._start.sealed
     assert ch._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce})) == "unverifiable"
-    plain = _node("channel", None)
-    assert plain._ctl(ctl(start, auth=None)) is None and not plain._start.sealed
-    assert plain._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce}, auth=None)) is None
+    # the same process never takes one run's start twice (a second node of the same role and session)
+    again = _node("slave", ring)
+    assert again._ctl(ctl(start | {"t": time.time()})) == "replayed_start" and again._start is None
+    plain = _node("channel", None)  # unsealed: a start without its time is taken as before
+    nonce2 = bytes(range(1, 17))
+    assert plain._ctl(ctl({k: v for k, v in start.items() if k != "t"} | {"nonce": nonce2}, auth=None)) is None
+    assert not plain._start.sealed
+    assert plain._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce2}, auth=None)) is None
     assert plain.stop.is_set()
 
 

@@ -35,7 +35,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import zenoh
 
 from ..core.auth import ENV_KEY, NONCE_LEN, SampleAuth
@@ -46,6 +45,7 @@ from ..runtime.node import publish_start, publish_stop
 from ..runtime.procs import die_with_parent
 from ..runtime.rt import add_rt_args, realtime_from_args
 from ..runtime.session import SessionError, SessionOptions, open_session
+from ..runtime.status import StatusReader
 
 EXIT_NOT_READY = 4
 EXIT_CRASHED = 5
@@ -132,18 +132,32 @@ class Status:
         self.last: dict[str, dict] = {}
         self.x_m: dict[int, float] = {}
         self.mode = ""  # "sealed" or "INSECURE", in front of the line
-        self.unreadable = 0  # status messages that could not be read (orchestrator.json)
+        self.reader = StatusReader(None, "")  # the run's (sealed: set_auth): what it refuses is counted
+        self.take_errors = 0  # status messages that were read but could not be used
+
+    def set_auth(self, auth: SampleAuth | None, session_name: str) -> None:
+        """Sealed runs believe only sealed status from the operator and the slave (a forged `ready`
+        must not start the run); the keyless channel's and monitor's stay plain."""
+        self.reader = StatusReader(auth, session_name)
 
     def on_sample(self, sample: Any) -> None:
         """The Zenoh callback: it counts what it cannot read and never raises into Zenoh."""
+        m = self.reader.read(sample)
+        if m is None:
+            return
         try:
-            m = msgpack.unpackb(sample.payload.to_bytes())
-            if not isinstance(m, dict):  # status is unsealed: anything may arrive there
-                raise TypeError(f"a status message is a {type(m).__name__}, not a map")
             self._take(m)
         except Exception:  # noqa: BLE001 - status is informational
             with self.lock:
-                self.unreadable += 1
+                self.take_errors += 1
+
+    @property
+    def unreadable(self) -> int:
+        """Status messages not used: refused by the reader (by reason in refused()) or unusable."""
+        return self.take_errors + sum(self.reader.counts().values())
+
+    def refused(self) -> dict[str, int]:
+        return self.reader.counts()
 
     def _take(self, m: dict) -> None:
         with self.lock:
@@ -415,6 +429,7 @@ class _Run:
         # the operator's playout delay, which the slave needs for F_e as felt at the master (in the start)
         self.d_sm = round((a.playout_h if a.playout_h is not None else scen.delay_sm) / scen.Ts)
         self.status.mode = "sealed" if self.auth is not None else "INSECURE"
+        self.status.set_auth(self.auth, self.name)
 
     def run_info(self) -> dict:
         """What a monitor, a recorder or a test needs to attach (never the key)."""
@@ -715,7 +730,8 @@ class _Run:
                "viewer": None if self.viewer is None else {"pid": self.viewer.proc.pid, "grpc_url": self.viewer.grpc_url,
                                                             "web_url": self.viewer.web_url},
                "events": self.events, "realtime": getattr(self, "realtime", None),
-               "status_unreadable": self.status.unreadable}
+               "status_unreadable": self.status.unreadable,
+               "status_refused": self.status.refused()}
         (self.parts / "orchestrator.json").write_text(json.dumps(doc, indent=2) + "\n")
         from .summary import assemble, print_table
 

@@ -12,7 +12,7 @@ Envelope: b"TSG2" || key_id (8 bytes) || tag (32 bytes) || payload, with
                            || nonce || u8 len(direction) || direction || key_id || payload)
 
 The tag binds the session name, the run's nonce (16 random bytes the leader puts in the start
-message), the direction ("ms", "sm", or "ctl" with an empty nonce) and the key id, so a sample of
+message), the direction ("ms", "sm", or "ctl" and "status" with an empty nonce) and the key id, so a sample of
 another run, session or direction does not verify (`bad_mac`) even under the same key: a capture
 replayed into a later run is refused before it reaches the playout buffer and marks no step seen.
 
@@ -41,7 +41,7 @@ ENV_KEY = "TELEOP_SAMPLE_KEY"  # hex key(s), ',' separated; how `teleop run` han
 
 UNSIGNED = "unsigned"  # no envelope (or a truncated one) where a sealed message is required
 BAD_MAC = "bad_mac"    # envelope present, tag does not verify for this run/session/direction/key
-DIRECTIONS = ("ms", "sm", "ctl")
+DIRECTIONS = ("ms", "sm", "ctl", "status")
 
 
 class AuthError(ValueError):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import resource
 import secrets
@@ -15,6 +16,7 @@ import sys
 import threading
 import time
 import zipfile
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +57,7 @@ from .rt import (
 )
 from .rt import sleep as rt_sleep
 from .session import ClockClient, SessionError, SessionOptions, open_session, serve_clock
+from .status import StatusReader, pack_status, status_seal
 from .telemetry import TelemetryPublisher, telemetry_key
 
 ROLES = ("operator", "channel", "slave")
@@ -147,6 +150,10 @@ START_SKEW_S = 60.0
 # the operator and the slave never join a run this long under way (the leader republishes its start
 # every 0.5 s): their loops would run the missed steps at once. A restarted channel may (it rejoins).
 UNDER_WAY_S = 1.0
+# a start copy (sealed: its `t`, when the leader put it, is in the tag) older or newer than this is
+# refused: the leader republishes every 0.5 s, so a genuine late joiner always has a fresh one
+START_WINDOW_S = 10.0
+_TAKEN_NONCES: OrderedDict[tuple[str, str, bytes], None] = OrderedDict()  # (session, role, nonce), recent
 MAX_D_SM = 1_000_000  # a start's d_sm beyond this (1000 s at 1 kHz) is refused as malformed
 TX_DIRECTION = {"operator": "ms", "slave": "sm"}
 
@@ -168,7 +175,8 @@ class Node:
         self._ctl_seal = self.auth.bind(self.keys.name, b"", "ctl") if self.auth is not None else None
         self._tx_seal: Seal | None = None
         self.ctl_rejected: dict[str, int] = {}
-        self.status_unreadable = 0  # status messages (unsealed) the leader's wait_start could not read
+        self._status_seal = status_seal(self.auth, self.keys.name)  # sealed status (shared/runtime/status.py)
+        self.status_reader = StatusReader(self.auth, self.keys.name)  # the leader's wait_start reads with it
         self._nonce = secrets.token_bytes(NONCE_LEN)  # used when this process leads the start
         self.out: Path | None = args.out
         self.runs_dir: Path | None = getattr(args, "runs_dir", None)
@@ -256,27 +264,7 @@ class Node:
             return "not_map"
         cmd = msg.get("cmd")
         if cmd == "start":
-            if self._start is not None:
-                return None  # the leader republishes it; the first one is the run's
-            epoch, steps, nonce = float(msg["epoch"]), int(msg["steps"]), msg.get("nonce", b"")
-            if not isinstance(nonce, bytes) or (self.auth is not None and len(nonce) != NONCE_LEN):
-                return "bad_nonce"
-            now = time.time()
-            if not (-START_SKEW_S - steps * self.scen.Ts < epoch - now < START_SKEW_S):
-                return "stale_start"
-            leader = str(msg.get("leader", ""))
-            d_sm = msg.get("d_sm")
-            if d_sm is not None and (type(d_sm) is not int or not 0 <= d_sm <= MAX_D_SM):
-                return "bad_d_sm"
-            if run_id(epoch, nonce) in (getattr(self.args, "skip_run", None) or []):
-                return "skipped_run"  # --repeat: the run a crashed predecessor was in
-            if self.role != "channel" and leader != self.role and self.local_epoch(epoch, leader) < now - UNDER_WAY_S:
-                return "under_way"
-            self._start = Start(epoch, steps, leader, nonce, sealed, d_sm)
-            self._tx_seal = (self.auth.bind(self.keys.name, nonce, TX_DIRECTION[self.role])
-                             if self.auth is not None and self.role in TX_DIRECTION else None)
-            self._start_ev.set()
-            return None
+            return self._ctl_start(msg, sealed)
         if cmd == "stop":
             st = self._start
             # only the leader of this run: its nonce and its name; a keyless channel cannot check a
@@ -289,16 +277,60 @@ class Node:
             return None
         return "unknown_cmd"
 
+    def _ctl_start(self, msg: dict, sealed: bool) -> str | None:
+        """Take the run's start, or say why not. Replays: a sealed start must carry `t` (when this copy
+        was put, leader's clock) within START_WINDOW_S of this host's clock, and a nonce is taken once
+        per process and role (`replayed_start`)."""
+        if self._start is not None:
+            return None  # the leader republishes it; the first one is the run's
+        epoch, steps, nonce = float(msg["epoch"]), int(msg["steps"]), msg.get("nonce", b"")
+        if not isinstance(nonce, bytes) or (self.auth is not None and len(nonce) != NONCE_LEN):
+            return "bad_nonce"
+        now = time.time()
+        if not (-START_SKEW_S - steps * self.scen.Ts < epoch - now < START_SKEW_S):
+            return "stale_start"
+        leader = str(msg.get("leader", ""))
+        t = msg.get("t")
+        if t is not None or sealed:
+            if type(t) not in (int, float) or not math.isfinite(t):
+                return "stale_start"  # a sealed start without its time (an old leader's, or a forgery)
+            if abs(self.local_epoch(float(t), leader) - now) > START_WINDOW_S:
+                return "stale_start"  # a copy put more than the window ago: a replay
+        d_sm = msg.get("d_sm")
+        if d_sm is not None and (type(d_sm) is not int or not 0 <= d_sm <= MAX_D_SM):
+            return "bad_d_sm"
+        if run_id(epoch, nonce) in (getattr(self.args, "skip_run", None) or []):
+            return "skipped_run"  # --repeat: the run a crashed predecessor was in
+        if self.role != "channel" and leader != self.role and self.local_epoch(epoch, leader) < now - UNDER_WAY_S:
+            return "under_way"
+        seen = (self.keys.name, self.role, nonce)
+        if nonce and seen in _TAKEN_NONCES:
+            return "replayed_start"  # this process took that run's start already
+        if nonce:
+            _TAKEN_NONCES[seen] = None
+            while len(_TAKEN_NONCES) > 1024:
+                _TAKEN_NONCES.popitem(last=False)
+        self._start = Start(epoch, steps, leader, nonce, sealed, d_sm)
+        self._tx_seal = (self.auth.bind(self.keys.name, nonce, TX_DIRECTION[self.role])
+                         if self.auth is not None and self.role in TX_DIRECTION else None)
+        self._start_ev.set()
+        return None
+
     def opener(self, direction: str) -> Seal | None:
         """After the start: the Seal that opens the peer's samples of this run (None: unsealed)."""
         if self.auth is None or self._start is None:
             return None
         return self.auth.bind(self.keys.name, self._start.nonce, direction)
 
+    @property
+    def status_unreadable(self) -> int:
+        """Status messages the leader's wait_start refused (unreadable, or forged in a sealed run)."""
+        return sum(self.status_reader.counts().values())
+
     def publish_status(self, **fields: Any) -> None:
         fields.setdefault("role", self.role)
         fields.setdefault("t", time.time())
-        self._status_pub.put(msgpack.packb(fields, use_bin_type=True))
+        self._status_pub.put(pack_status(self._status_seal, fields))
 
     def wait_start(self, peers: list[str] | None = None,
                    before_start: Callable[[], Any] | None = None) -> Start | None:
@@ -308,13 +340,10 @@ class Node:
         ready: set[str] = set()
         sub = None
         if self.args.lead:
-            def on_status(s: Any) -> None:
-                try:
-                    m = msgpack.unpackb(s.payload.to_bytes())
-                    if m.get("state") == "ready":
-                        ready.add(m.get("role"))
-                except Exception:  # noqa: BLE001 - anyone may put there: counted, never raised into Zenoh
-                    self.status_unreadable += 1
+            def on_status(s: Any) -> None:  # refusals counted by the reader, never raised into Zenoh
+                m = self.status_reader.read(s)
+                if m is not None and m.get("state") == "ready":
+                    ready.add(m.get("role"))
             sub = self.session.declare_subscriber(f"{self.keys.prefix}/status/*", on_status)
         try:
             while not self.stop.is_set() and time.time() < deadline:
@@ -759,7 +788,7 @@ def publish_start(session: Any, keys: Keys, steps: int, leader: str, lead_s: flo
     sealed (direction "ctl") and carries the run's nonce; d_sm: the operator's playout delay (samples)."""
     if epoch is None:
         epoch = clock() + lead_s
-    msg = {"cmd": "start", "epoch": epoch, "steps": steps, "leader": leader, "nonce": bytes(nonce)}
+    msg = {"cmd": "start", "epoch": epoch, "steps": steps, "leader": leader, "nonce": bytes(nonce), "t": clock()}
     if d_sm is not None:
         msg["d_sm"] = int(d_sm)
     session.put(ctl_key(keys), _ctl_bytes(keys, msg, auth))
