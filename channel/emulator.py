@@ -79,6 +79,8 @@ class Direction(SubscribedWorker):
         self.duplicated_k: deque[int] = deque(maxlen=self.RECENT)
         self.tracker = ClockTracker(node.session, node.keys.clock(sender))
         self.to_mono = SenderToMonotonic()
+        # until the tracker has an estimate: the sender's wall clock taken as this host's (offset 0, as before)
+        self.imp.set_clock_offset(-wall_minus_monotonic()[0])
         self.pub = sample_publisher(node.session, dst)
         self._start(node.session, src, f"channel:{name}")
 

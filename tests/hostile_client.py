@@ -85,7 +85,8 @@ class Client:
 
     def _status(self, sample) -> None:
         try:
-            m = msgpack.unpackb(sample.payload.to_bytes())
+            b = sample.payload.to_bytes()  # sealed in sealed runs (read unverified: the client needs the step only)
+            m = msgpack.unpackb(b[44:] if b[:4] == MAGIC else b)
             if m.get("state") == "running":
                 with self.lock:
                     self.n = max(self.n, int(m["n"]))

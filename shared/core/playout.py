@@ -337,6 +337,25 @@ class Mailbox(Generic[S]):
         self.stale += 1
         return STALE
 
+    def push_copy(self, k: int, t_send: float, t_arrival: float) -> str | None:
+        """An exact byte copy of a sample push() accepted (the receiver knew its bytes before decoding:
+        RecentCopies): counted as push() would count that second copy (DUPLICATE, or the time
+        refusals first), without decoding or verifying it. None when push() would classify it
+        otherwise (its k consumed and forgotten, or skipped unseen): the caller decodes it as usual."""
+        delay = _finite("t_arrival", t_arrival) - (t_send + self.offset)
+        if delay < -self.max_future_s or delay > self.max_age_s:
+            return None
+        if k >= self._next:
+            dup = k in self._box and k - self._next < self.ahead
+        else:
+            i = k % self.window
+            dup = self._ring_k[i] == k and self._ring_state[i] in (_TAKEN, _LATE, _SKIPPED_SEEN)
+        if not dup:
+            return None
+        self.pushed += 1
+        self.duplicate += 1
+        return DUPLICATE
+
     def _delay(self, sample: S, t_arrival: float) -> float:
         delay = t_arrival - (sample.t_send + self.offset)
         self.delays.add(delay)
@@ -440,3 +459,40 @@ class Mailbox(Generic[S]):
             "delay": self.delays.summary(defer),
             "slack": self.slacks.summary(defer),
         }
+
+
+class RecentCopies:
+    """The identities (exact bytes) of the most recent `size` copies a receiver decoded, with what it
+    learnt from each: (k, t_send) of an accepted sample, or the reason a deterministic refusal gave
+    (a forged or malformed payload is refused for the same reason every time). A flood of exact copies
+    is then refused with a dict lookup before any decoding or MAC (docs/safety.md). Bounded: a fixed
+    ring of keys evicts the oldest."""
+
+    def __init__(self, size: int = 4096):
+        if size < 1:
+            raise ValueError(f"size must be >= 1, got {size}")
+        self.size = int(size)
+        self._seen: dict[bytes, tuple[int, float] | str] = {}
+        self._ring: list[bytes | None] = [None] * self.size
+        self._i = 0
+        self.hits = 0
+
+    def get(self, ident: bytes) -> tuple[int, float] | str | None:
+        v = self._seen.get(ident)
+        if v is not None:
+            self.hits += 1
+        return v
+
+    def put(self, ident: bytes, what: tuple[int, float] | str) -> None:
+        if ident in self._seen:
+            self._seen[ident] = what
+            return
+        old = self._ring[self._i]
+        if old is not None:
+            self._seen.pop(old, None)
+        self._ring[self._i] = ident
+        self._i = (self._i + 1) % self.size
+        self._seen[ident] = what
+
+    def __len__(self) -> int:
+        return len(self._seen)

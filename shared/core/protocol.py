@@ -398,6 +398,12 @@ class Decoder:
             self.accepted += 1
         return sample
 
+    def count(self, reason: str) -> None:
+        """Count one more refusal for `reason` without decoding (an exact copy of a payload already
+        refused for it: shared/core/playout.py RecentCopies)."""
+        with self._lock:
+            self.rejected[reason] += 1
+
     def _reject(self, e: DecodeError) -> None:
         with self._lock:
             self.rejected[e.reason] += 1

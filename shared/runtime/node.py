@@ -29,6 +29,7 @@ from ..core.auth import NONCE_LEN, AuthError, SampleAuth, Seal, is_sealed, peek
 from ..core.clocksync import ClockEstimator
 from ..core.forces import ForceProfile
 from ..core.playout import (
+    ACCEPTED,
     AHEAD_MIN,
     AHEAD_S,
     MAX_AGE_S,
@@ -36,10 +37,11 @@ from ..core.playout import (
     WINDOW,
     Late,
     Mailbox,
+    RecentCopies,
     Taken,
     resolve_quantiles,
 )
-from ..core.protocol import Decoder, Keys
+from ..core.protocol import REASONS, Decoder, Keys
 from ..core.samples import MasterState, SlaveState
 from ..core.scenario import Scenario, load, with_overrides
 from .frontdoor import add_controller_args, seconds
@@ -154,7 +156,13 @@ UNDER_WAY_S = 1.0
 # refused: the leader republishes every 0.5 s, so a genuine late joiner always has a fresh one
 START_WINDOW_S = 10.0
 _TAKEN_NONCES: OrderedDict[tuple[str, str, bytes], None] = OrderedDict()  # (session, role, nonce), recent
-MAX_D_SM = 1_000_000  # a start's d_sm beyond this (1000 s at 1 kHz) is refused as malformed
+MAX_D_SM = 1_000_000
+# exact copies recognised before decoding (PlayoutWorker._known_copy): the last RECENT_COPIES payloads
+# of at most RECENT_MAX_BYTES (a sealed sample is ~100-200 bytes), at most ~2 MB per receiver
+RECENT_COPIES = 4096
+RECENT_MAX_BYTES = 512
+# refusals that depend on the bytes alone (decoding, MAC): the same copy is refused the same way
+DETERMINISTIC_REFUSALS = frozenset(REASONS) | {"unsigned", "bad_mac"}  # a start's d_sm beyond this (1000 s at 1 kHz) is refused as malformed
 TX_DIRECTION = {"operator": "ms", "slave": "sm"}
 
 
@@ -926,6 +934,8 @@ class PlayoutWorker:
         self.clock = clock
         self.wrong_type = 0
         self.wrong_schema = 0  # a sample whose extras do not fit this run's controller: dropped, counted
+        self.recent = RecentCopies(RECENT_COPIES)  # exact copies refused before decoding (_known_copy)
+        self.copies_dropped = 0
         self.lock = threading.Lock()
         self.sub = session.declare_subscriber(key, direct(self._on_sample))
 
@@ -933,8 +943,13 @@ class PlayoutWorker:
         payload = sample.payload.to_bytes()
         with self.lock:
             t_arr = self.clock()
+            if self._known_copy(payload, t_arr):
+                return
             msg = self.decoder(payload)
             if msg is None:
+                err = self.decoder.last_error
+                if err is not None and err.reason in DETERMINISTIC_REFUSALS and len(payload) <= RECENT_MAX_BYTES:
+                    self.recent.put(payload, err.reason)
                 return
             if self.expect is not None and not isinstance(msg, self.expect):
                 self.wrong_type += 1
@@ -942,14 +957,31 @@ class PlayoutWorker:
             if len(msg.ext) != self.ext_len:
                 self.wrong_schema += 1
                 return
-            self.buf.push(msg, t_arr)
+            if self.buf.push(msg, t_arr) == ACCEPTED:
+                self.recent.put(payload, (msg.k, msg.t_send))
+
+    def _known_copy(self, payload: bytes, t_arr: float) -> bool:
+        """Cheap refusals first: an exact copy of recent bytes is counted as what it was the first time
+        (a duplicate of an accepted sample, or the same refusal) without decoding or a MAC."""
+        seen = self.recent.get(payload) if len(payload) <= RECENT_MAX_BYTES else None
+        if seen is None:
+            return False
+        if isinstance(seen, str):
+            self.decoder.count(seen)
+            self.copies_dropped += 1
+            return True
+        if self.buf.push_copy(seen[0], seen[1], t_arr) is None:
+            return False
+        self.copies_dropped += 1
+        return True
 
     def bind(self, seal: Seal | None) -> None:
         """After the start: open the peer's samples with the run's Seal (a keyed worker refuses
-        everything as bad_mac until then)."""
+        everything as bad_mac until then; those verdicts are forgotten now)."""
         if seal is not None:
             with self.lock:
                 self.decoder.auth = seal
+                self.recent = RecentCopies(RECENT_COPIES)
 
     def take(self, k: int) -> Taken | None:
         """At the consumer's tick for k: the sample with its delay and slack, or None (late or lost)."""
@@ -971,6 +1003,7 @@ class PlayoutWorker:
             s["rejected_reasons"] = dict(self.decoder.rejected)
             s["wrong_type"] = self.wrong_type
             s["wrong_schema"] = self.wrong_schema
+            s["copies_dropped_early"] = self.copies_dropped  # also in duplicate / rejected_reasons
         s["playout_delay"] = self.h
         return s
 
