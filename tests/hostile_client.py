@@ -19,7 +19,12 @@ Attacks (the key ring from --key is needed by those marked *):
   future *       sealed for this run: k = 10**9, t_send now + 100 s, t_send now - 1000 s
                                                       -> out_of_window, future_t_send, old_t_send
   ctl_stop       {"cmd": "stop"} unsealed, and one with a wrong nonce sealed *, on ctl -> not obeyed
-  capture        (passive) keep the sealed payloads seen on ms/tx into "file"
+  capture        (passive) keep the sealed payloads seen on ms/tx into "file" (and the sealed starts seen
+                 on ctl into "ctl_file")
+  forge_ready    `ready` with a clock estimate on status/slave and status/operator, unsigned and sealed
+                 with the attacker's own key                         -> unsigned, bad_mac (status readers)
+  replay_start   the sealed starts of an earlier run of this session ("file" from capture's ctl_file), on
+                 ctl                                                 -> stale_start
   fuzz *         seeded malformed payloads by category on ms/tx, ms/rx, sm/rx, ctl, status/slave; those
                  on rx keys sealed for this run so they reach the decoder
 """
@@ -78,6 +83,7 @@ class Client:
         self.nonce: bytes | None = None
         self.newest_ms: bytes | None = None
         self.captured: list[str] = []
+        self.captured_ctl: list[str] = []  # the sealed starts seen on ctl (the last 20)
         self.subs = [self.s.declare_subscriber(f"{self.p}/status/slave", self._status),
                      self.s.declare_subscriber(f"{self.p}/ctl", self._ctl),
                      self.s.declare_subscriber(f"{self.p}/ms/tx", self._ms)]
@@ -99,6 +105,9 @@ class Client:
             m = msgpack.unpackb(b[44:] if b[:4] == MAGIC else b)
             if m.get("cmd") == "start" and self.nonce is None:
                 self.nonce = bytes(m["nonce"])
+            if m.get("cmd") == "start" and b[:4] == MAGIC:
+                with self.lock:
+                    self.captured_ctl = (self.captured_ctl + [b.hex()])[-20:]
         except Exception:  # noqa: BLE001, S110
             pass
 
@@ -239,9 +248,39 @@ def a_ctl_stop(c: Client, a: dict) -> dict:
 def a_capture(c: Client, a: dict) -> dict:
     time.sleep(a.get("seconds", 2.0))
     with c.lock:
-        caps = list(c.captured)
+        caps, ctl = list(c.captured), list(c.captured_ctl)
     Path(a["file"]).write_text(json.dumps(caps))
-    return {"captured": len(caps)}
+    if a.get("ctl_file"):
+        Path(a["ctl_file"]).write_text(json.dumps(ctl))
+    return {"captured": len(caps), "captured_ctl": len(ctl)}
+
+
+def a_forge_ready(c: Client, a: dict) -> dict:
+    """`ready` (and a clock estimate) on the operator's and the slave's status keys: unsigned, and sealed
+    with a key of the attacker's own -> refused by a sealed run's readers (unsigned, bad_mac)."""
+    own = bytes(range(7, 39))
+    out = []
+    for i in range(a["count"] // 4):
+        for role in ("slave", "operator"):
+            body = msgpack.packb({"role": role, "state": "ready", "t": time.time(), "clock_offset": 0.5,
+                                  "clock_bound": 1e-6})
+            out += [(f"status/{role}", body), (f"status/{role}", seal(own, c.name, b"", "status", body))]
+    for key, p in paced(out, a["rate"]):
+        c.put(key, p)
+    n = len(out) // 4
+    return {"puts": {"status/slave": 2 * n, "status/operator": 2 * n},
+            "expect": {"orchestrator": {"unsigned": 2 * n, "bad_mac": 2 * n},
+                       "operator_from_slave": {"unsigned": n, "bad_mac": n}}}
+
+
+def a_replay_start(c: Client, a: dict) -> dict:
+    """The sealed starts of an earlier run of this session (capture with ctl_file), put again on ctl:
+    older than the start window -> stale_start at the operator and the slave."""
+    caps = [bytes.fromhex(h) for h in json.loads(Path(a["file"]).read_text())]
+    out = [caps[i % len(caps)] for i in range(a["count"])]
+    for p in paced(out, a["rate"]):
+        c.put("ctl", p)
+    return {"puts": {"ctl": len(out)}, "expect": {"ctl": {"stale_start": len(out)}}}
 
 
 # --- the fuzzer ---------------------------------------------------------------------------------------
@@ -320,7 +359,7 @@ def a_fuzz(c: Client, a: dict) -> dict:
 
 ATTACKS = {"forge": a_forge, "flood_k": a_flood_k, "channel_flood": a_channel_flood, "dup_flood": a_dup_flood,
            "replay": a_replay, "foreign": a_foreign, "future": a_future, "ctl_stop": a_ctl_stop,
-           "capture": a_capture, "fuzz": a_fuzz}
+           "capture": a_capture, "fuzz": a_fuzz, "forge_ready": a_forge_ready, "replay_start": a_replay_start}
 
 
 def main(argv: list[str]) -> int:

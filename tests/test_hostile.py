@@ -211,7 +211,7 @@ def fuzzed(tmp_path_factory: pytest.TempPathFactory, key: Path) -> dict:
     (tmp / "fuzz.json").write_text(json.dumps(payloads))
     capture = tmp / "capture.json"
     s = _run_attacked(tmp, "fz", key, [
-        {"attack": "capture", "file": str(capture), "seconds": 1.0, "after_n": 20},
+        {"attack": "capture", "file": str(capture), "seconds": 1.0, "after_n": 20, "ctl_file": str(tmp / "ctl.json")},
         {"attack": "fuzz", "file": str(tmp / "fuzz.json"), "rate": 2000, "seed": 3},
     ])
     s["_expect"], s["_n"], s["_capture"], s["_cats"] = expect, {k: len(v) for k, v in payloads.items()}, capture, cats
@@ -267,6 +267,40 @@ def test_forged_replayed_foreign_and_future_samples_are_refused_and_the_run_stay
     for role in ("operator", "slave"):  # an unsealed stop is unsigned; a sealed one with another nonce is not ours
         assert s["_parts"][role]["ctl_rejected"] == {"unsigned": n_stop // 2, "not_this_run": n_stop // 2}
     assert s["sm"]["rejected"] == 0
+
+
+def test_forged_ready_replayed_start_and_a_16000_per_s_duplicate_flood_leave_the_run_exact(fuzzed, key,
+                                                                                          tmp_path_factory):
+    """Issue 23's doors: forged `ready` and clock estimates on the operator's and the slave's status
+    keys, the sealed starts of the first run of this session (name "fz", same provisioned key) put
+    again, and 5 s of copies of a genuine sample at 16,000 msg/s (today: genuine samples up to 2.8 s
+    late, docs/protocol.md). Every refusal counted where it is read, the run exact, nothing late."""
+    ctl_caps = json.loads((fuzzed["_capture"].parent / "ctl.json").read_text())
+    assert len(ctl_caps) >= 1
+    tmp = tmp_path_factory.mktemp("doors")
+    attacks = [
+        {"attack": "forge_ready", "count": 400, "rate": 1000, "after_n": 20},
+        {"attack": "replay_start", "file": str(fuzzed["_capture"].parent / "ctl.json"), "count": 40, "rate": 200},
+        {"attack": "dup_flood", "count": 80_000, "rate": 16_000},
+    ]
+    s = _run_attacked(tmp, "fz", key, attacks)
+    rep = {r["attack"]: r for r in s["_report"]}
+    orch = json.loads((tmp / "fz" / "parts" / "orchestrator.json").read_text())
+    op, sl = s["_parts"]["operator"], s["_parts"]["slave"]
+    mi = sl["master_in"]
+    print(f"\nattacks: {[(r['attack'], r.get('puts'), round(r['seconds'], 1)) for r in s['_report']]}\n"
+          f"teleop run refused status {orch['status_refused']}; operator refused the slave's "
+          f"{op['clock_used']['slave_status_refused']}; ctl refused: operator {op['ctl_rejected']}, slave "
+          f"{sl['ctl_rejected']}; copies {mi['duplicate']} duplicate + {mi['stale']} stale, "
+          f"{mi['copies_dropped_early']} before decoding; ms slack min {s['ms'].get('slack_s', {}).get('min')}")
+    _clean(s)
+    assert orch["status_refused"] == rep["forge_ready"]["expect"]["orchestrator"]
+    assert op["clock_used"]["slave_status_refused"] == rep["forge_ready"]["expect"]["operator_from_slave"]
+    assert op["clock_used"]["offset_operator_minus_slave"] != 0.5  # the forged estimate was not used
+    n_ctl = rep["replay_start"]["puts"]["ctl"]
+    assert op["ctl_rejected"] == sl["ctl_rejected"] == {"stale_start": n_ctl}
+    assert mi["duplicate"] + mi["stale"] == rep["dup_flood"]["puts"]["ms/rx"] > 10_000
+    assert mi["copies_dropped_early"] > 0.9 * rep["dup_flood"]["puts"]["ms/rx"]
 
 
 # --- deploy: Zenoh's own limits -----------------------------------------------------------------------

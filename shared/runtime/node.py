@@ -288,9 +288,8 @@ class Node:
     def _ctl_start(self, msg: dict, sealed: bool) -> str | None:
         """Take the run's start, or say why not. Replays: a sealed start must carry `t` (when this copy
         was put, leader's clock) within START_WINDOW_S of this host's clock, and a nonce is taken once
-        per process and role (`replayed_start`)."""
-        if self._start is not None:
-            return None  # the leader republishes it; the first one is the run's
+        per process and role (`replayed_start`). The window is checked before the leader's republished
+        copies are ignored, so a replay during the run is counted too."""
         epoch, steps, nonce = float(msg["epoch"]), int(msg["steps"]), msg.get("nonce", b"")
         if not isinstance(nonce, bytes) or (self.auth is not None and len(nonce) != NONCE_LEN):
             return "bad_nonce"
@@ -304,6 +303,8 @@ class Node:
                 return "stale_start"  # a sealed start without its time (an old leader's, or a forgery)
             if abs(self.local_epoch(float(t), leader) - now) > START_WINDOW_S:
                 return "stale_start"  # a copy put more than the window ago: a replay
+        if self._start is not None:
+            return None  # the leader republishes it; the first one is the run's
         d_sm = msg.get("d_sm")
         if d_sm is not None and (type(d_sm) is not int or not 0 <= d_sm <= MAX_D_SM):
             return "bad_d_sm"
