@@ -311,9 +311,9 @@ def test_hardened_router_config_is_the_router_config_plus_rate_limits():
     base = (DEPLOY / "zenoh" / "mtls" / "router.json5").read_text()
     hard = (DEPLOY / "zenoh" / "mtls" / "router-hardened.json5").read_text()
     body = hard.split("\n", 2)[2]  # after the two header lines
-    start, end = body.index("  // ---- rate limits"), body.index("  access_control: {")
+    start, end = body.index("    // ---- rate limits"), body.index("  ],\n  access_control: {")
     assert body[:start] + body[end:] == base
-    assert "downsampling" in body[start:end]
+    assert '"samples-in"' in body[start:end] and '"control-in"' in base
 
 
 def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
