@@ -319,9 +319,9 @@ def test_hardened_router_config_is_the_router_config_plus_rate_limits():
 def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
     """The router with deploy/zenoh/mtls/router-hardened.json5: a channel certificate (allowed to put
     on */rx) puts on ms/rx every millisecond for a second; the slave certificate's subscriber gets at
-    most the 200 Hz cap. (Zenoh keeps one budget per rule, not per key: while a flood lasts, genuine
-    samples on keys of that rule are starved too; the rule bounds the receivers' work, the supervisor
-    holds through the loss. deploy/README.md.)"""
+    most the 200 Hz cap. Zenoh keeps that budget per rule and per client connection: a second,
+    genuine channel session putting on the same key every 50 ms meanwhile loses nothing (issue 23:
+    the flood does not starve it; deploy/README.md section 5)."""
     import threading
 
     from teleop.shared.commands.orchestrate import free_port
@@ -339,28 +339,39 @@ def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
     ropts = SessionOptions(config_file=mtls / "router-hardened.json5", listen=[ep], tls_ca=certs / "ca.pem",
                            tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
     got = [0]
+    genuine: list[bytes] = []
     lock = threading.Lock()
 
-    def cb(_s) -> None:
+    def cb(s) -> None:
+        b = s.payload.to_bytes()
         with lock:
-            got[0] += 1
+            if b.startswith(b"genuine"):
+                genuine.append(b)
+            else:
+                got[0] += 1
 
     with open_session(ropts, "router"), open_session(opts("slave"), "slave") as slave, \
-            open_session(opts("channel"), "channel") as channel:
+            open_session(opts("channel"), "channel") as channel, open_session(opts("channel"), "channel") as good:
         sub = slave.declare_subscriber("teleop/lim/ms/rx", cb)
         time.sleep(0.5)
         pub = channel.declare_publisher("teleop/lim/ms/rx")
+        gpub = good.declare_publisher("teleop/lim/ms/rx")
         t0 = time.monotonic()
-        n = 0
+        n = sent = 0
         while time.monotonic() - t0 < 1.0:
             pub.put(b"x" * 80)
             n += 1
+            if time.monotonic() - t0 >= sent * 0.05:
+                gpub.put(b"genuine %d" % sent)
+                sent += 1
             time.sleep(0.001)
         elapsed = time.monotonic() - t0
         time.sleep(0.5)
         sub.undeclare()
-    print(f"\n{n} puts in {elapsed:.2f} s: {got[0]} reached the slave (cap 200 Hz)")
+    print(f"\n{n} puts in {elapsed:.2f} s: {got[0]} reached the slave (cap 200 Hz); the genuine session's "
+          f"{len(genuine)} of {sent}")
     assert n > 300 and 20 <= got[0] <= 200 * elapsed + 5
+    assert len(genuine) == sent >= 15
 
 
 # --- control messages and keys ------------------------------------------------------------------------
