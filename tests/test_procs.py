@@ -1,7 +1,9 @@
+import contextlib
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from teleop.shared.runtime.procs import stop_process
 
@@ -85,3 +87,82 @@ def test_stop_on_signals_survives_a_burst_of_signals():
             if p.poll() is None:
                 p.kill()
         assert p.returncode == 0 and "stopped ['SIGTERM']" in out, (p.returncode, out)
+
+
+def _burst(p: subprocess.Popen, n: int = 300) -> None:
+    for _ in range(n):
+        try:
+            p.send_signal(signal.SIGTERM)
+        except ProcessLookupError:
+            return
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True, check=False).stdout
+    return [int(x) for x in out.split()]
+
+
+def test_a_repeat_service_survives_a_burst_of_sigterms(tmp_path) -> None:
+    """`teleop slave --repeat` under 300 SIGTERMs: its signals go through procs.stop_on_signals (a thread
+    passes the stop to its session child), so it exits 0 having stopped it, every time."""
+    import os
+
+    from teleop.shared.commands.orchestrate import free_port
+
+    for i in range(3):
+        log = tmp_path / f"svc{i}.log"
+        with open(log, "w") as f:
+            svc = subprocess.Popen([sys.executable, "-m", "teleop.shared.cli", "slave", "--scenario", "fast",
+                                    "--name", f"burst{os.getpid()}{i}", "--insecure", "--mode", "client",
+                                    "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait-router", "30",
+                                    "--repeat", "--runs-dir", str(tmp_path / f"runs{i}")],
+                                   stdout=f, stderr=subprocess.STDOUT)
+        try:
+            end = time.time() + 60
+            while not (kids := _children(svc.pid)) and time.time() < end:
+                time.sleep(0.1)
+            assert kids, log.read_text()
+            time.sleep(1.0)  # the child is importing / waiting for its router
+            _burst(svc)
+            assert svc.wait(30) == 0, log.read_text()[-2000:]
+            assert "stopped after 0 session(s)" in log.read_text()
+            assert all(not os.path.exists(f"/proc/{k}") or Path(f"/proc/{k}/stat").read_text().split()[2] == "Z"
+                       for k in kids), log.read_text()
+        finally:
+            if svc.poll() is None:
+                svc.kill()
+                svc.wait()
+            for k in _children(svc.pid):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(k, signal.SIGKILL)
+
+
+def test_teleop_run_survives_a_burst_of_sigterms(tmp_path) -> None:
+    """`teleop run` under 300 SIGTERMs mid-run: one Interrupted at the next poll (procs.stop_on_signals,
+    not a handler raising wherever the main thread is), the processes stopped, exit 128 + 15, the
+    results written."""
+    import json
+
+    for i in range(2):
+        out = tmp_path / f"run{i}"
+        p = subprocess.Popen([sys.executable, "-m", "teleop.shared.cli", "run", "--scenario", "fast", "--duration", "30",
+                              "--out", str(out), "--quiet"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            end = time.time() + 90
+            while time.time() < end and not (out / "parts" / "slave.log").exists():
+                time.sleep(0.1)
+            end = time.time() + 90  # running: the slave has logged its start line
+            while time.time() < end and "run " not in (out / "parts" / "slave.log").read_text():
+                time.sleep(0.1)
+            time.sleep(1.0)
+            _burst(p)
+            _, err = p.communicate(timeout=90)
+            assert p.returncode == 128 + signal.SIGTERM, err[-2000:]
+            doc = json.loads((out / "parts" / "orchestrator.json").read_text())
+            assert all(c["rc"] is not None for c in doc["children"]), doc["children"]
+            assert [e["kind"] for e in doc["events"]].count("interrupted") == 1
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()

@@ -42,7 +42,7 @@ from ..core.protocol import Keys
 from ..core.scenario import Scenario
 from ..runtime.frontdoor import OutDir, add_controller_args, scenario_for, seconds, warn
 from ..runtime.node import publish_start, publish_stop
-from ..runtime.procs import die_with_parent
+from ..runtime.procs import die_with_parent, stop_on_signals
 from ..runtime.rt import add_rt_args, realtime_from_args
 from ..runtime.session import SessionError, SessionOptions, open_session
 from ..runtime.status import StatusReader
@@ -340,35 +340,44 @@ class Interrupted(Exception):
 
 
 class _Signals:
-    """SIGINT, SIGTERM and SIGHUP all stop the run cleanly (raise Interrupted in the main thread);
-    held back while children are spawned or stopped, so none is left half started or unstopped."""
+    """SIGINT, SIGTERM and SIGHUP all stop the run cleanly (Interrupted, raised in the main thread at its
+    next check(), every POLL_S); held back while children are spawned or stopped, so none is left half
+    started or unstopped. The signals arrive through procs.stop_on_signals (a thread reads them from the
+    wakeup fd; the Python-level handler does nothing), never a handler that raises or sets an Event
+    itself: a burst of them (PR_SET_PDEATHSIG sends one per exiting thread of a dead parent) cannot
+    interrupt the stop or leave a lock half taken."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self) -> None:
         self.deferred = True
         self.pending: int | None = None
-        self.old = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
+        self.raised = False
+        self.old = {s: signal.getsignal(s) for s in self.SIGNALS}
+        stop_on_signals(self._on_stop, self.SIGNALS)
 
-    def _handler(self, signum: int, _frame: Any) -> None:
-        if self.deferred:
-            self.pending = self.pending or signum
-            return
-        self.deferred = True  # a second signal (SIGHUP after SIGTERM, ...) must not interrupt the stop
-        raise Interrupted(signum)
+    def _on_stop(self, names: list[str]) -> None:  # the signal thread
+        if self.pending is None:
+            self.pending = int(signal.Signals[names[0]])
+
+    def check(self) -> None:
+        """Raise Interrupted once, for the first stop signal, unless held."""
+        if not self.deferred and not self.raised and self.pending is not None:
+            self.deferred = self.raised = True  # a second signal (SIGHUP after SIGTERM) must not interrupt the stop
+            raise Interrupted(self.pending)
 
     def allow(self) -> None:
         self.deferred = False
-        if self.pending is not None:
-            sig, self.pending = self.pending, None
-            raise Interrupted(sig)
+        self.check()
 
     def hold(self) -> None:
         self.deferred = True
 
     def restore(self) -> None:
+        """The handlers from before (after the run: Ctrl-C during the summary interrupts it as usual)."""
+        signal.set_wakeup_fd(-1)
         for s, h in self.old.items():
-            signal.signal(s, h)
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 def _exit_text(rc: int) -> str:
@@ -612,6 +621,7 @@ class _Run:
                 self.not_ready = True
                 return False
             time.sleep(POLL_S)
+            self.sig.check()
         return True
 
     def _supervise(self) -> None:
@@ -654,6 +664,7 @@ class _Run:
                 _status(self.status.line(self.scen.Ts))
                 next_line = now + 0.25
             time.sleep(POLL_S)
+            self.sig.check()
 
     def _exited(self, c: _Child) -> None:
         assert c.rc is not None
@@ -749,19 +760,11 @@ class _Run:
             if code == 0:
                 print(f"the web viewer keeps serving this run at {self.viewer.web_url}; Ctrl-C to stop",
                       file=sys.stderr, flush=True)
-                old = {sg: signal.signal(sg, _interrupt) for sg in (signal.SIGTERM, signal.SIGHUP)}
-                try:
-                    with contextlib.suppress(KeyboardInterrupt):
-                        threading.Event().wait()
-                finally:
-                    for sg, h in old.items():
-                        signal.signal(sg, h)
+                served = threading.Event()  # until SIGINT, SIGTERM or SIGHUP (procs.stop_on_signals)
+                stop_on_signals(lambda _names: served.set())
+                served.wait()
             self.viewer.stop()
         return code
-
-
-def _interrupt(_signum: int, _frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 def _status(line: str) -> None:

@@ -15,12 +15,14 @@ Every child is given --skip-run for the runs its predecessors were in: it never 
 finished run (the leader may still republish it) nor rejoins one it crashed out of.
 
 CRASH_LIMIT crashes within CRASH_WINDOW_S end the loop with 1, so systemd's own start limit applies.
-SIGTERM, SIGINT and SIGHUP are passed to the child, which writes its results; then the loop exits 0.
+SIGTERM, SIGINT and SIGHUP are passed to the child, which writes its results; then the loop exits 0
+(procs.stop_on_signals: a thread of its own reads them, so a burst of them cannot interrupt the loop).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import subprocess
 import sys
@@ -28,7 +30,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from .procs import die_with_parent
+from .procs import die_with_parent, stop_on_signals
 from .results import latest_run
 
 RETRY_S = 5.0
@@ -56,14 +58,15 @@ def run_repeated(role: str, args: argparse.Namespace) -> int:
     stop = False
     child: subprocess.Popen | None = None
 
-    def on_signal(signum: int, _frame: object) -> None:
+    def on_stop(_names: list[str]) -> None:  # the signal thread (procs.stop_on_signals), not a handler
         nonlocal stop
         stop = True
-        if child is not None and child.poll() is None:
-            child.send_signal(signal.SIGTERM)
+        c = child
+        if c is not None and c.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                c.send_signal(signal.SIGTERM)
 
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, on_signal)
+    stop_on_signals(on_stop)
     skip: list[str] = []
     crashes: list[float] = []
     sessions = 0
@@ -107,8 +110,7 @@ def run_repeated(role: str, args: argparse.Namespace) -> int:
 
 
 def _sleep(s: float, stopped: Callable[[], bool]) -> None:
-    """Polls instead of waiting on an Event: the signal handler runs on this thread and an Event's
-    lock taken there could deadlock (shared/runtime/node.py, install_signals)."""
+    """Polls the stop flag (set from the signal thread of procs.stop_on_signals)."""
     end = time.monotonic() + s
     while time.monotonic() < end and not stopped():
         time.sleep(0.1)
