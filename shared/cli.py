@@ -345,6 +345,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help="dgpc (clipped) against dgpc-qp (the limits over the horizon) on saturating profiles: "
                         "RMS, peak forces, time per step against the tick at 20 Hz and 1 kHz; JSON")
     s.add_argument("--quick", action="store_true", help="--qp: shorter runs (6 s at 1 kHz)")
+    s.add_argument("--soak", action="store_true",
+                   help="long runs with 10 %% loss each way and an outage every few minutes, sampled: RSS, "
+                        "threads and open files of every process, result file sizes, the clock bound; "
+                        "prints their slopes per minute (issue 23); JSON")
+    s.add_argument("--minutes", type=float, default=60.0,
+                   help="--soak: minutes of paper-1 at 20 Hz (default 60); lan-1khz runs --khz-minutes")
+    s.add_argument("--khz-minutes", type=float, default=None, help="--soak: minutes of lan-1khz (default minutes / 6)")
+    s.add_argument("--soak-out", type=Path, default=Path("out/soak"), help="--soak: its runs and samples")
     s.set_defaults(func=_cmd_bench)
 
 

@@ -130,6 +130,11 @@ def main(args: argparse.Namespace) -> int:
 
         run_qp_bench(quick=args.quick)  # prints its JSON
         return 0
+    if getattr(args, "soak", False):
+        from .bench_soak import run_soak
+
+        print(json.dumps(run_soak(args.soak_out, args.minutes, args.khz_minutes), indent=2))
+        return 0
     if getattr(args, "hostile", False):
         from .bench_hostile import run as run_hostile
 

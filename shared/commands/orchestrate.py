@@ -126,6 +126,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_rt_args(p, cpus=False)  # passed to operator, channel and slave; the orchestrator's embedded router too
 
 
+X_M_KEEP = 1000  # operator positions by step kept for the status line's error (Status.x_m)
+
+
 class Status:
     def __init__(self) -> None:
         self.lock = threading.Lock()
@@ -168,6 +171,9 @@ class Status:
                 self.last[role] = m
             if m.get("role") == "operator" and "x_m" in m:
                 self.x_m[int(m["n"])] = float(m["x_m"])
+                if len(self.x_m) > 2 * X_M_KEEP:  # bounded over runs of any length: the line needs the recent ones
+                    for n in sorted(self.x_m)[:-X_M_KEEP]:
+                        del self.x_m[n]
 
     def ready(self, roles: list[str]) -> bool:
         with self.lock:

@@ -425,11 +425,10 @@ def _recording(out: Path, parts: Path, rid: str, top: dict | None, tsl: dict | N
     tracking error where both ends are there; no scene, no telemetry-only traces). Returns (source, missing)."""
     mon = parts / "monitor.rrd"
     if mon.exists() and mon.stat().st_size > 0:
-        from ..views.rerun_log import read_scalars
+        from ..views.rerun_log import has_entities
 
         with contextlib.suppress(Exception):  # unreadable: rebuilt below
-            got = read_scalars(mon)
-            if "/positions/x_s" in got or "/positions/x_m" in got:
+            if has_entities(mon, ("/positions/x_s", "/positions/x_m")):
                 mon.replace(out / "recording.rrd")
                 return "monitor", []
     names = {"x_m": "/positions/x_m", "F_h": "/forces/F_h", "F_e_felt": "/forces/F_e_felt",

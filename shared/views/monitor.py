@@ -45,6 +45,16 @@ SEND_EVERY = 10    # cycles per send (1 s): fewer, larger chunks (a software-ren
 PROBE_S = 2.0      # TCP probe of --rerun-connect: the report comes within this
 QUEUE_MAX = 200_000  # messages; beyond, the oldest are dropped (counted)
 SCENE_EVERY_S = 0.1  # the scene at most at 10 Hz of step time
+# Long runs (docs/rerun.md, "Long runs"): the Rerun SDK keeps memory in proportion to the chunks a
+# RecordingStream has sent (rerun-sdk 0.41, rerun issue 12623; measured ~6 MB per minute of paper-1 at
+# full rate, and closing the stream for a new one freed neither it nor its threads). So the first FULL_S
+# of step time is recorded at full rate, then every scalar and the scene at most at LONG_HZ, gathered
+# and sent every LONG_SEND cycles of SEND_EVERY (one chunk per entity per LONG_SEND s); the full-rate
+# traces are in the results (operator.npz, slave.npz) whatever the run's length.
+FULL_S = 60.0
+LONG_HZ = 2.0
+LONG_SEND = 30  # handles (30 s) per send after FULL_S
+XS_MAX = 200_000  # slave positions kept for the end-of-run check against teleop sim (_vs_sim's limit)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -74,6 +84,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --serve-web: keep serving after the run until Ctrl-C")
     p.add_argument("--max-s", type=seconds, default=None,
                    help="give up this long after the start if the roles never end (default: duration + 120 s)")
+    p.add_argument("--full-s", type=seconds, default=FULL_S,
+                   help=f"record the first S seconds of step time at full rate, then at most {LONG_HZ:g} Hz, sent "
+                        f"every {LONG_SEND} s (default {FULL_S:g}; 0: always full rate; the monitor's memory "
+                        "grows ~6 MB a minute at full rate with paper-1; the results keep the full-rate traces)")
     SessionOptions.add_arguments(p)
 
 
@@ -119,7 +133,8 @@ SAMPLES_MIN_TS = 0.005  # s: 200 Hz and slower
 class Monitor:
     """The logging side: everything in here runs on the drain thread."""
 
-    def __init__(self, rec: Any, scen: Any, roles: tuple[str, ...], window_s: float | None):
+    def __init__(self, rec: Any, scen: Any, roles: tuple[str, ...], window_s: float | None,
+                 full_s: float = FULL_S):
         from . import rerun_log as rl
 
         self.rl, self.rec, self.scen, self.roles = rl, rec, scen, roles
@@ -136,8 +151,14 @@ class Monitor:
         self.rows: dict[str, dict[int, dict[str, float | None]]] = {"operator": {}, "slave": {}}
         self.last: dict[str, dict[str, float | None]] = {r: {} for r in roles}
         self.tx_t: dict[str, dict[int, float]] = {"ms": {}, "sm": {}}
-        self.x_s: dict[int, float] = {}  # the slave's trace, for the end-of-run check against teleop sim
+        # the slave's trace for the end-of-run check against teleop sim: a fixed array (bounded, 8 B a step)
+        self.x_s = np.full(max(scen.steps, 1) if scen.steps <= XS_MAX else 0, np.nan)  # longer: no check
         self.moved: set[str] = set()
+        self.full_k = round(full_s / self.Ts) if full_s > 0 else None  # from this step on: LONG_HZ
+        self.long_every = max(1, round(1.0 / (LONG_HZ * self.Ts)))
+        self._cols: Any = None  # the columns gathered since the last send (and _scene_cols)
+        self._scene_cols: Any = None
+        self._handles = 0
         self.scene_every = max(1, round(SCENE_EVERY_S / self.Ts))
         self.scene_next = 0
         self.counts = {"telemetry": 0, "samples": 0, "events": 0, "scalars": 0}
@@ -145,11 +166,17 @@ class Monitor:
         self.F_ref = max(float(abs(F).max()) if len(F) else 1.0, 1e-6)
         self.scale = SceneScale.for_forces(self.F_ref)
         self.rail = self.scale.rail_m
+        self._statics()
+        self._metrics(final=False, k=0)
+
+    def _statics(self) -> None:
+        """What the recording starts with: styles, the rails, the scenario, the blueprint."""
+        rl, rec = self.rl, self.rec
         rl.log_styles(rec, rl.ENTITIES)
         rl.log_scene_static(rec, self.rail)
-        rec.log("/scenario", rl.rr.TextDocument(scenario_markdown(scen), media_type="text/markdown"), static=True)
-        self._metrics(final=False, k=0)
+        rec.log("/scenario", rl.rr.TextDocument(scenario_markdown(self.scen), media_type="text/markdown"), static=True)
         self._blueprint()
+
 
     # ---- output ---------------------------------------------------------------------------------
     def _blueprint(self) -> None:
@@ -176,24 +203,32 @@ class Monitor:
     diff_vs_sim: float | None = None
 
     # ---- input ----------------------------------------------------------------------------------
-    def handle(self, items: list[tuple[str, bytes, float]]) -> None:
-        cols = self.rl.Columns()
+    def handle(self, items: list[tuple[str, bytes, float]], flush: bool = False) -> None:
+        """Log what arrived. In the long part of a run (after full_s) the columns are gathered over
+        LONG_SEND handles and sent then (or with flush): Rerun's cost is per chunk, not per value."""
+        if self._cols is None:
+            self._cols, self._scene_cols = self.rl.Columns(), self.rl.SceneColumns()
+        cols, scene = self._cols, self._scene_cols
         touched: set[int] = set()
-        if not items:
-            return
         for kind, payload, t_arr in items:
             if kind.startswith("tel:"):
                 self._telemetry(kind[4:], payload, cols, touched)
             elif kind.startswith(("tx:", "rx:")):
                 self._sample(kind[:2], kind[3:], payload, t_arr, cols)
-        self.counts["scalars"] += cols.send(self.rec, self.Ts)
-        scene = self.rl.SceneColumns()
+        long = self.full_k is not None and self.match._newest >= self.full_k
         for n in sorted(touched):
             if n >= self.scene_next and n in self.rows["operator"] and n in self.rows["slave"]:
                 self._scene(n, scene)
-                self.scene_next = n + self.scene_every
-        scene.send(self.rec, self.Ts, self.F_ref)
+                self.scene_next = n + (max(self.scene_every, self.long_every) if long else self.scene_every)
         self._trim()
+        self._handles += 1
+        if long and not flush and self._handles % LONG_SEND:
+            return
+        if self.full_k is not None and self.long_every > 1:
+            cols.decimate(self.full_k, self.long_every)
+        self.counts["scalars"] += cols.send(self.rec, self.Ts)
+        scene.send(self.rec, self.Ts, self.F_ref)
+        self._cols = None
 
     def _telemetry(self, role: str, payload: bytes, cols: Any, touched: set[int]) -> None:
         try:
@@ -225,7 +260,7 @@ class Monitor:
         keep = self.rows.get(role)
         if role == "slave":
             for k, v in zip(t.k, t.cols.get("x_s", []), strict=False):
-                if v is not None:
+                if v is not None and 0 <= k < len(self.x_s):
                     self.x_s[k] = v
         pair = None if self.samples else {"operator": ("x_m", self.match.master), "slave": ("x_s", self.match.slave)}.get(role)
         for i, k in enumerate(t.k):
@@ -337,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
     stop_on_signals(lambda _names: stop.set())  # not a handler that sets it: that hung on the Event's lock
     inbox = _Inbox()
     subs = _subscribe(session, keys, roles, inbox, args.direct, reads_samples(scen.Ts))
-    mon = Monitor(rec, scen, roles, window)
+    mon = Monitor(rec, scen, roles, window, full_s=args.full_s)
     print(f"teleop monitor: watching teleop/{args.name} (recording {rid})", file=sys.stderr, flush=True)
     t_end = time.time() + (args.max_s if args.max_s is not None else scen.duration + 120.0)
     status = session.declare_publisher(keys.status("monitor"))
@@ -370,7 +405,7 @@ def _watch(mon: Monitor, inbox: _Inbox, status: Any, roles: tuple[str, ...], sto
             mon.handle(inbox.take())
         if set(roles) <= mon.done or time.time() > t_end:
             break
-    mon.handle(inbox.take())
+    mon.handle(inbox.take(), flush=True)
 
 
 def _set_sinks(args: argparse.Namespace, rec: Any, rid: str) -> Any:
@@ -379,38 +414,50 @@ def _set_sinks(args: argparse.Namespace, rec: Any, rid: str) -> Any:
     said on stderr and skipped."""
     import rerun as rr
 
-    from . import rerun_log as rl
-
     out = args.out or (args.save.parent if args.save is not None else Path("."))
     sinks: list[Any] = []
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(args.save))
-    viewer = None
-    try:
-        if args.viewer or args.serve_web:
-            viewer = rl.start_viewer("web" if args.serve_web else "native", out / "viewer.log", bind=args.bind,
-                                     grpc_port=args.grpc_port, web_port=args.web_port, nice=args.nice,
-                                     detach=args.viewer)
-            sinks.append(rr.GrpcSink(viewer.grpc_url))
-            if viewer.web_url:
-                print(f"teleop monitor: web viewer at {viewer.web_url}", file=sys.stderr, flush=True)
-            print(f"teleop monitor: the viewer's log is {viewer.log}", file=sys.stderr, flush=True)
-    except RuntimeError as e:
-        print(f"teleop monitor: {e}; going on without it", file=sys.stderr, flush=True)
-    if args.rerun_connect:
-        why = rl.probe_url(args.rerun_connect, PROBE_S)
-        if why is None:
-            sinks.append(rr.GrpcSink(args.rerun_connect))
-        else:
-            print(f"teleop monitor: cannot reach --rerun-connect {args.rerun_connect}: {why}; going on without it"
-                  + (f", still saving {args.save}" if args.save else ""), file=sys.stderr, flush=True)
+    viewer = _start_viewer(args, out)
+    if viewer is not None:
+        sinks.append(rr.GrpcSink(viewer.grpc_url))
+    if args.rerun_connect and _remote_ok(args):
+        sinks.append(rr.GrpcSink(args.rerun_connect))
     if not sinks:
         path = out / f"{rid}.rrd"
         print(f"teleop monitor: no viewer and no file; saving to {path}", file=sys.stderr)
         sinks.append(rr.FileSink(path))
     rec.set_sinks(*sinks)
     return viewer
+
+
+def _start_viewer(args: argparse.Namespace, out: Path) -> Any:
+    from . import rerun_log as rl
+
+    if not (args.viewer or args.serve_web):
+        return None
+    try:
+        viewer = rl.start_viewer("web" if args.serve_web else "native", out / "viewer.log", bind=args.bind,
+                                 grpc_port=args.grpc_port, web_port=args.web_port, nice=args.nice,
+                                 detach=args.viewer)
+    except RuntimeError as e:
+        print(f"teleop monitor: {e}; going on without it", file=sys.stderr, flush=True)
+        return None
+    if viewer.web_url:
+        print(f"teleop monitor: web viewer at {viewer.web_url}", file=sys.stderr, flush=True)
+    print(f"teleop monitor: the viewer's log is {viewer.log}", file=sys.stderr, flush=True)
+    return viewer
+
+
+def _remote_ok(args: argparse.Namespace) -> bool:
+    from . import rerun_log as rl
+
+    why = rl.probe_url(args.rerun_connect, PROBE_S)
+    if why is not None:
+        print(f"teleop monitor: cannot reach --rerun-connect {args.rerun_connect}: {why}; going on without it"
+              + (f", still saving {args.save}" if args.save else ""), file=sys.stderr, flush=True)
+    return why is None
 
 
 def _subscribe(session: Any, keys: Keys, roles: tuple[str, ...], inbox: _Inbox, direct: bool,
@@ -458,10 +505,12 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _vs_sim(scen: Any, x_s: dict[int, float]) -> float | None:
-    """max |x_s - x_s(teleop sim)| over a gap-free slave trace from step 0 (None otherwise)."""
-    n = len(x_s)
-    if n < 2 or max(x_s) != n - 1 or n > 200_000:
+def _vs_sim(scen: Any, x_s: np.ndarray) -> float | None:
+    """max |x_s - x_s(teleop sim)| over a gap-free slave trace from step 0 (NaN: not received; None
+    when there is a gap, or a step beyond the array's XS_MAX)."""
+    seen = np.flatnonzero(~np.isnan(x_s))
+    n = int(seen[-1]) + 1 if len(seen) else 0
+    if n < 2 or len(seen) != n:
         return None
     from ..core.sim import simulate
 
@@ -472,6 +521,6 @@ def _vs_sim(scen: Any, x_s: dict[int, float]) -> float | None:
     except Exception:  # noqa: BLE001 - a metric, not a reason to lose the recording
         return None
     ref = sim.traces["x_s"][:n]
-    got = np.array([x_s[k] for k in range(n)])
+    got = x_s[:n]
     d = np.abs(got - ref)
     return float(d.max()) if np.all(np.isfinite(d)) else math.nan

@@ -587,6 +587,20 @@ class RrdScalars(Mapping[str, np.ndarray]):
         return len(self.values)
 
 
+def has_entities(path: str | Path, entities: tuple[str, ...]) -> bool:
+    """Whether the recording in an .rrd file has temporal data on any of `entities`. Streams only those
+    entities' chunks (the summary's check of the monitor's file: read_scalars would hold the whole file)."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = RrdReader(path)
+    for store in reader.recordings():
+        if reader.stream(store=store).filter(content=list(entities), is_static=False).to_chunks():
+            return True
+    return False
+
+
 def read_scalars(path: str | Path) -> RrdScalars:
     """Read every recording store of an .rrd file; used by tests and offline checks (needs pyarrow)."""
     from rerun.chunk import RrdReader
@@ -800,6 +814,13 @@ class Columns:
         ks, vs = self.data.setdefault(path, ([], []))
         ks.append(k)
         vs.append(float(v))
+
+    def decimate(self, from_k: int, every: int) -> None:
+        """Keep, from step from_k on, only the steps that are multiples of `every` (long runs)."""
+        for path, (ks, vs) in list(self.data.items()):
+            keep = [i for i, k in enumerate(ks) if k < from_k or k % every == 0]
+            if len(keep) < len(ks):
+                self.data[path] = ([ks[i] for i in keep], [vs[i] for i in keep])
 
     def send(self, rec: rr.RecordingStream, Ts: float) -> int:
         ts_ns = _ts_ns(Ts)
