@@ -374,6 +374,59 @@ def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
     assert len(genuine) == sent >= 15
 
 
+def test_the_default_router_config_caps_ctl_and_status_floods_and_not_a_genuine_rate(tmp_path):
+    """deploy/zenoh/mtls/router.json5's control-in limits: the operator certificate (allowed on ctl)
+    putting on ctl every millisecond for a second gets at most 20 through; the slave certificate's
+    status at 100 Hz (every 10 ticks at Ts = 1 ms, what a genuine 1 kHz slave sends) all passes."""
+    import threading
+
+    from teleop.shared.commands.orchestrate import free_port
+    from teleop.shared.runtime.session import SessionOptions, open_session
+
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(DEPLOY / "certs" / "make-certs.sh"), str(certs)], check=True, capture_output=True)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    mtls = DEPLOY / "zenoh" / "mtls"
+
+    def opts(role: str) -> SessionOptions:
+        return SessionOptions(config_file=mtls / f"{role}.json5", connect=[ep], tls_ca=certs / "ca.pem",
+                              tls_cert=certs / f"{role}.pem", tls_key=certs / f"{role}-key.pem")
+
+    ropts = SessionOptions(config_file=mtls / "router.json5", listen=[ep], tls_ca=certs / "ca.pem",
+                           tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
+    got = {"ctl": 0, "status": 0}
+    lock = threading.Lock()
+
+    def cb(which: str):
+        def on(_s) -> None:
+            with lock:
+                got[which] += 1
+        return on
+
+    with open_session(ropts, "router"), open_session(opts("slave"), "slave") as slave, \
+            open_session(opts("operator"), "operator") as operator:
+        subs = [slave.declare_subscriber("teleop/lim/ctl", cb("ctl")),
+                operator.declare_subscriber("teleop/lim/status/slave", cb("status"))]
+        time.sleep(0.5)
+        ctl, status = operator.declare_publisher("teleop/lim/ctl"), slave.declare_publisher("teleop/lim/status/slave")
+        t0 = time.monotonic()
+        n = sent = 0
+        while time.monotonic() - t0 < 1.0:
+            ctl.put(b"x" * 60)
+            n += 1
+            if time.monotonic() - t0 >= sent * 0.01:
+                status.put(b"status %d" % sent)
+                sent += 1
+            time.sleep(0.001)
+        elapsed = time.monotonic() - t0
+        time.sleep(0.5)
+        for sub in subs:
+            sub.undeclare()
+    print(f"\n{n} ctl puts in {elapsed:.2f} s: {got['ctl']} passed (cap 20/s); status at 100 Hz: {got['status']} of {sent}")
+    assert n > 300 and 5 <= got["ctl"] <= 20 * elapsed + 2
+    assert got["status"] == sent >= 80
+
+
 # --- control messages and keys ------------------------------------------------------------------------
 def _node(role: str, auth):
     """A Node without a session: just what _ctl needs."""

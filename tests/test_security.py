@@ -208,10 +208,11 @@ def test_put_subscribe_matrix(certs: Path, router: str) -> None:
             for suffix in allowed + denied:
                 subs.append(sessions[role].declare_subscriber(f"teleop/{NAME}/{suffix}", inbox.cb(role)))
         time.sleep(0.5)
-        for role in ROLES:
-            for suffix in SUFFIXES:
-                for _ in range(N):
+        for _ in range(N):  # one put per (sender, key) every 60 ms: under the config's ingress limits
+            for role in ROLES:  # (control-in: ctl 20/s, status 500/s per connection), which are not tested here
+                for suffix in SUFFIXES:
                     sessions[role].put(f"teleop/{NAME}/{suffix}", role.encode())
+            time.sleep(0.06)
         expected: Counter[tuple[str, str, str]] = Counter()
         for sub_role, (allowed, denied) in SUBSCRIBES.items():
             for sender, puts in PUT_ALLOWED.items():

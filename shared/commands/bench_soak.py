@@ -97,6 +97,7 @@ def _series(rows: list[dict], get: Any) -> dict[str, Any] | None:
     if late.sum() >= 2 and np.ptp(t[late]) > 0:
         out["slope_per_min"] = float(np.polyfit(t[late] / 60.0, v[late], 1)[0])
         out["range_after_settle"] = float(np.ptp(v[late]))
+        out["growth_after_settle"] = float(v[late].max() - v[late][0])  # above its value at the first minute
     return out
 
 
