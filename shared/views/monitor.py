@@ -141,7 +141,8 @@ class Monitor:
         self.Ts = scen.Ts
         self.samples = reads_samples(self.Ts)
         self.window_s = window_s
-        self.match = TrackingMatcher()
+        # pairs wait at most 2 minutes of steps (at 20 Hz 2400, not 20,000: bounded memory within minutes)
+        self.match = TrackingMatcher(window=min(TrackingMatcher.window, max(1000, round(120.0 / self.Ts))))
         self.decoders = {f"{x}:{d}": Decoder() for x in ("tx", "rx") for d in ("ms", "sm")}  # sealed: read unchecked
         self.tel_rejected: dict[str, int] = {}
         self.last_seq: dict[str, int] = {}
