@@ -33,3 +33,25 @@ def test_a_fast_soak_is_flat_after_its_first_minute(tmp_path: Path) -> None:
     # the recording after the first minute: at most 2 Hz, sent every 30 s (was 5.4 MB a minute at full rate)
     assert r["files_mb"]["monitor.rrd"]["slope_per_min"] < 1.0, r["files_mb"]["monitor.rrd"]
     assert r["clock_bound_s"]["max"] < 1e-3
+
+
+def test_long_runs_decimate_the_recording_and_check_the_trace_in_a_fixed_array() -> None:
+    import numpy as np
+    from teleop.shared.core.scenario import load
+    from teleop.shared.views.monitor import _vs_sim
+    from teleop.shared.views.rerun_log import Columns
+
+    c = Columns()
+    for k in range(30):
+        c.add("/a", k, float(k))
+    c.decimate(from_k=10, every=5)
+    assert c.data["/a"] == (list(range(10)) + [10, 15, 20, 25], [float(k) for k in list(range(10)) + [10, 15, 20, 25]])
+    scen = load("fast")
+    from teleop.shared.core.sim import simulate
+
+    ref = simulate(scen, check=False).traces["x_s"]
+    x = np.full(scen.steps, np.nan)
+    x[:50] = ref[:50]
+    assert _vs_sim(scen, x) == 0.0  # gap-free from step 0: checked
+    x[20] = np.nan
+    assert _vs_sim(scen, x) is None  # a gap: not checked
