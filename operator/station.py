@@ -7,7 +7,6 @@ import argparse
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
 from ..shared.core import human
@@ -17,17 +16,20 @@ from ..shared.core.sim import MasterStation, controller_spec, make_operator_side
 from ..shared.core.supervisor import HOLD, STATE_CODE, OperatorTick
 from ..shared.runtime.node import ClockTracker, Node, RoleRun, Start, add_common_args, run_role, take_due
 from ..shared.runtime.rt import Ticker
+from ..shared.runtime.status import StatusReader
 from .console import StationConsole
 
 
 class PeerEstimate:
     """The slave's own estimate of (operator - slave), from its status messages. The pair is one
     attribute, replaced whole by the subscriber's thread: the loop never reads an offset with the
-    bound of another message. Unreadable status messages are counted, not raised."""
+    bound of another message. Unreadable status messages are counted, not raised; in a sealed run
+    only the slave's sealed status is read (`reader`: a forged estimate is refused and counted)."""
 
-    def __init__(self) -> None:
+    def __init__(self, reader: StatusReader | None = None) -> None:
         self.pair: tuple[float | None, float] = (None, float("inf"))
         self.bad = 0
+        self.reader = reader or StatusReader(None, "")
 
     @property
     def offset(self) -> float | None:
@@ -38,8 +40,11 @@ class PeerEstimate:
         return self.pair[1]
 
     def on_status(self, sample: object) -> None:
+        m = self.reader.read(sample)
+        if m is None:
+            self.bad += 1
+            return
         try:
-            m = msgpack.unpackb(sample.payload.to_bytes())  # type: ignore[attr-defined]
             if m.get("clock_offset") is not None and m.get("clock_bound") is not None:
                 self.pair = (float(m["clock_offset"]), float(m["clock_bound"]))
         except Exception:  # noqa: BLE001 - a peer's status is advisory; counted in the result
@@ -95,7 +100,7 @@ class OperatorRun(RoleRun):
         super().__init__(node, keys.sm_rx, SlaveSample, keys.ms_tx, "slave", node.scen.playout_d("sm") * node.scen.Ts,
                          ext_len=len(controller_spec(node.scen).sm_ext))
         self.ad = None  # [playout] h = "auto": adaptive_rt.AdaptiveEnd, from the start
-        self.peer_est = PeerEstimate()
+        self.peer_est = PeerEstimate(StatusReader(node.auth, keys.name))
         peer_sub = node.session.declare_subscriber(keys.status("slave"), self.peer_est.on_status)
         node.on_close(peer_sub.undeclare)
         node.open_telemetry()
@@ -193,13 +198,14 @@ class OperatorRun(RoleRun):
                 "epoch": self.start.epoch, "sent": self.n_done, "timing": self.ticker.stats.summary(defer),
                 "feedback": self.rx.stats(defer), "concealed": self.side.sup.concealed, "clock": tracker.snapshot(),
                 "clock_used": {"offset_operator_minus_slave": best_offset(tracker, peer_est),
-                               "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad},
+                               "slave_bound": peer_est.bound, "slave_status_unreadable": peer_est.bad,
+                               "slave_status_refused": peer_est.reader.counts()},
                 "supervisor": {k: v for k, v in sup.items() if k != "events"}, "events": sup["events"],
                 "force": node.scen.force.name,
                 "operator_model": "console" if self.console is not None else node.scen.operator.model,
                 "motion": node.scen.operator.motion if node.scen.operator.model == "arm" else None, "realtime": getattr(node, "realtime", None),
                 "peers": node.liveness.snapshot(), "ctl_rejected": dict(node.ctl_rejected),
-                "status_unreadable": node.status_unreadable,
+                "status_unreadable": node.status_unreadable, "status_refused": node.status_reader.counts(),
                 "cpu_s": self.cpu_s(), "gc": self.gc_summary(),
                 "console": None if self.console is None else self.console.summary(),
                 "stopped_by_person": self.stopped_by_person,

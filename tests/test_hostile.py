@@ -211,7 +211,7 @@ def fuzzed(tmp_path_factory: pytest.TempPathFactory, key: Path) -> dict:
     (tmp / "fuzz.json").write_text(json.dumps(payloads))
     capture = tmp / "capture.json"
     s = _run_attacked(tmp, "fz", key, [
-        {"attack": "capture", "file": str(capture), "seconds": 1.0, "after_n": 20},
+        {"attack": "capture", "file": str(capture), "seconds": 1.0, "after_n": 20, "ctl_file": str(tmp / "ctl.json")},
         {"attack": "fuzz", "file": str(tmp / "fuzz.json"), "rate": 2000, "seed": 3},
     ])
     s["_expect"], s["_n"], s["_capture"], s["_cats"] = expect, {k: len(v) for k, v in payloads.items()}, capture, cats
@@ -269,6 +269,40 @@ def test_forged_replayed_foreign_and_future_samples_are_refused_and_the_run_stay
     assert s["sm"]["rejected"] == 0
 
 
+def test_forged_ready_replayed_start_and_a_16000_per_s_duplicate_flood_leave_the_run_exact(fuzzed, key,
+                                                                                          tmp_path_factory):
+    """Issue 23's doors: forged `ready` and clock estimates on the operator's and the slave's status
+    keys, the sealed starts of the first run of this session (name "fz", same provisioned key) put
+    again, and 5 s of copies of a genuine sample at 16,000 msg/s (today: genuine samples up to 2.8 s
+    late, docs/protocol.md). Every refusal counted where it is read, the run exact, nothing late."""
+    ctl_caps = json.loads((fuzzed["_capture"].parent / "ctl.json").read_text())
+    assert len(ctl_caps) >= 1
+    tmp = tmp_path_factory.mktemp("doors")
+    attacks = [
+        {"attack": "forge_ready", "count": 400, "rate": 1000, "after_n": 20},
+        {"attack": "replay_start", "file": str(fuzzed["_capture"].parent / "ctl.json"), "count": 40, "rate": 200},
+        {"attack": "dup_flood", "count": 80_000, "rate": 16_000},
+    ]
+    s = _run_attacked(tmp, "fz", key, attacks)
+    rep = {r["attack"]: r for r in s["_report"]}
+    orch = json.loads((tmp / "fz" / "parts" / "orchestrator.json").read_text())
+    op, sl = s["_parts"]["operator"], s["_parts"]["slave"]
+    mi = sl["master_in"]
+    print(f"\nattacks: {[(r['attack'], r.get('puts'), round(r['seconds'], 1)) for r in s['_report']]}\n"
+          f"teleop run refused status {orch['status_refused']}; operator refused the slave's "
+          f"{op['clock_used']['slave_status_refused']}; ctl refused: operator {op['ctl_rejected']}, slave "
+          f"{sl['ctl_rejected']}; copies {mi['duplicate']} duplicate + {mi['stale']} stale, "
+          f"{mi['copies_dropped_early']} before decoding; ms slack min {s['ms'].get('slack_s', {}).get('min')}")
+    _clean(s)
+    assert orch["status_refused"] == rep["forge_ready"]["expect"]["orchestrator"]
+    assert op["clock_used"]["slave_status_refused"] == rep["forge_ready"]["expect"]["operator_from_slave"]
+    assert op["clock_used"]["offset_operator_minus_slave"] != 0.5  # the forged estimate was not used
+    n_ctl = rep["replay_start"]["puts"]["ctl"]
+    assert op["ctl_rejected"] == sl["ctl_rejected"] == {"stale_start": n_ctl}
+    assert mi["duplicate"] + mi["stale"] == rep["dup_flood"]["puts"]["ms/rx"] > 10_000
+    assert mi["copies_dropped_early"] > 0.9 * rep["dup_flood"]["puts"]["ms/rx"]
+
+
 # --- deploy: Zenoh's own limits -----------------------------------------------------------------------
 DEPLOY = HERE.parent / "deploy"
 
@@ -277,17 +311,17 @@ def test_hardened_router_config_is_the_router_config_plus_rate_limits():
     base = (DEPLOY / "zenoh" / "mtls" / "router.json5").read_text()
     hard = (DEPLOY / "zenoh" / "mtls" / "router-hardened.json5").read_text()
     body = hard.split("\n", 2)[2]  # after the two header lines
-    start, end = body.index("  // ---- rate limits"), body.index("  access_control: {")
+    start, end = body.index("    // ---- rate limits"), body.index("  ],\n  access_control: {")
     assert body[:start] + body[end:] == base
-    assert "downsampling" in body[start:end]
+    assert '"samples-in"' in body[start:end] and '"control-in"' in base
 
 
 def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
     """The router with deploy/zenoh/mtls/router-hardened.json5: a channel certificate (allowed to put
     on */rx) puts on ms/rx every millisecond for a second; the slave certificate's subscriber gets at
-    most the 200 Hz cap. (Zenoh keeps one budget per rule, not per key: while a flood lasts, genuine
-    samples on keys of that rule are starved too; the rule bounds the receivers' work, the supervisor
-    holds through the loss. deploy/README.md.)"""
+    most the 200 Hz cap. Zenoh keeps that budget per rule and per client connection: a second,
+    genuine channel session putting on the same key every 50 ms meanwhile loses nothing (issue 23:
+    the flood does not starve it; deploy/README.md section 5)."""
     import threading
 
     from teleop.shared.commands.orchestrate import free_port
@@ -305,28 +339,92 @@ def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
     ropts = SessionOptions(config_file=mtls / "router-hardened.json5", listen=[ep], tls_ca=certs / "ca.pem",
                            tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
     got = [0]
+    genuine: list[bytes] = []
     lock = threading.Lock()
 
-    def cb(_s) -> None:
+    def cb(s) -> None:
+        b = s.payload.to_bytes()
         with lock:
-            got[0] += 1
+            if b.startswith(b"genuine"):
+                genuine.append(b)
+            else:
+                got[0] += 1
 
     with open_session(ropts, "router"), open_session(opts("slave"), "slave") as slave, \
-            open_session(opts("channel"), "channel") as channel:
+            open_session(opts("channel"), "channel") as channel, open_session(opts("channel"), "channel") as good:
         sub = slave.declare_subscriber("teleop/lim/ms/rx", cb)
         time.sleep(0.5)
         pub = channel.declare_publisher("teleop/lim/ms/rx")
+        gpub = good.declare_publisher("teleop/lim/ms/rx")
         t0 = time.monotonic()
-        n = 0
+        n = sent = 0
         while time.monotonic() - t0 < 1.0:
             pub.put(b"x" * 80)
             n += 1
+            if time.monotonic() - t0 >= sent * 0.05:
+                gpub.put(b"genuine %d" % sent)
+                sent += 1
             time.sleep(0.001)
         elapsed = time.monotonic() - t0
         time.sleep(0.5)
         sub.undeclare()
-    print(f"\n{n} puts in {elapsed:.2f} s: {got[0]} reached the slave (cap 200 Hz)")
+    print(f"\n{n} puts in {elapsed:.2f} s: {got[0]} reached the slave (cap 200 Hz); the genuine session's "
+          f"{len(genuine)} of {sent}")
     assert n > 300 and 20 <= got[0] <= 200 * elapsed + 5
+    assert len(genuine) == sent >= 15
+
+
+def test_the_default_router_config_caps_ctl_and_status_floods_and_not_a_genuine_rate(tmp_path):
+    """deploy/zenoh/mtls/router.json5's control-in limits: the operator certificate (allowed on ctl)
+    putting on ctl every millisecond for a second gets at most 20 through; the slave certificate's
+    status at 100 Hz (every 10 ticks at Ts = 1 ms, what a genuine 1 kHz slave sends) all passes."""
+    import threading
+
+    from teleop.shared.commands.orchestrate import free_port
+    from teleop.shared.runtime.session import SessionOptions, open_session
+
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(DEPLOY / "certs" / "make-certs.sh"), str(certs)], check=True, capture_output=True)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    mtls = DEPLOY / "zenoh" / "mtls"
+
+    def opts(role: str) -> SessionOptions:
+        return SessionOptions(config_file=mtls / f"{role}.json5", connect=[ep], tls_ca=certs / "ca.pem",
+                              tls_cert=certs / f"{role}.pem", tls_key=certs / f"{role}-key.pem")
+
+    ropts = SessionOptions(config_file=mtls / "router.json5", listen=[ep], tls_ca=certs / "ca.pem",
+                           tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
+    got = {"ctl": 0, "status": 0}
+    lock = threading.Lock()
+
+    def cb(which: str):
+        def on(_s) -> None:
+            with lock:
+                got[which] += 1
+        return on
+
+    with open_session(ropts, "router"), open_session(opts("slave"), "slave") as slave, \
+            open_session(opts("operator"), "operator") as operator:
+        subs = [slave.declare_subscriber("teleop/lim/ctl", cb("ctl")),
+                operator.declare_subscriber("teleop/lim/status/slave", cb("status"))]
+        time.sleep(0.5)
+        ctl, status = operator.declare_publisher("teleop/lim/ctl"), slave.declare_publisher("teleop/lim/status/slave")
+        t0 = time.monotonic()
+        n = sent = 0
+        while time.monotonic() - t0 < 1.0:
+            ctl.put(b"x" * 60)
+            n += 1
+            if time.monotonic() - t0 >= sent * 0.01:
+                status.put(b"status %d" % sent)
+                sent += 1
+            time.sleep(0.001)
+        elapsed = time.monotonic() - t0
+        time.sleep(0.5)
+        for sub in subs:
+            sub.undeclare()
+    print(f"\n{n} ctl puts in {elapsed:.2f} s: {got['ctl']} passed (cap 20/s); status at 100 Hz: {got['status']} of {sent}")
+    assert n > 300 and 5 <= got["ctl"] <= 20 * elapsed + 2
+    assert got["status"] == sent >= 80
 
 
 # --- control messages and keys ------------------------------------------------------------------------
@@ -361,12 +459,19 @@ def test_control_messages_only_the_leaders_start_and_stop_are_obeyed():
     def ctl(msg: dict, auth=ring) -> bytes:
         return _ctl_bytes(keys, msg, auth)
 
-    start = {"cmd": "start", "epoch": time.time() + 0.5, "steps": 100, "leader": "orchestrator", "nonce": nonce}
+    start = {"cmd": "start", "epoch": time.time() + 0.5, "steps": 100, "leader": "orchestrator", "nonce": nonce,
+             "t": time.time()}
     for role in ("slave", "operator"):
         n = _node(role, ring)
         assert n._ctl(ctl({"cmd": "stop"}, auth=None)) == "unsigned"  # the attack of the issue's table
         assert n._ctl(ctl(start, auth=SampleAuth(bytes(32)))) == "bad_mac"  # another key
         assert n._ctl(ctl(start | {"epoch": time.time() - 3600})) == "stale_start"  # an old run's start
+        # a copy of this run's start put 11 s ago (a replay: the leader puts a fresh one every 0.5 s),
+        # one put 11 s ahead of this clock, a sealed one without its time: outside START_WINDOW_S
+        assert n._ctl(ctl(start | {"t": time.time() - 11.0})) == "stale_start"
+        assert n._ctl(ctl(start | {"t": time.time() + 11.0})) == "stale_start"
+        assert n._ctl(ctl({k: v for k, v in start.items() if k != "t"})) == "stale_start"
+        assert n._ctl(ctl(start | {"t": "now"})) == "stale_start"
         assert n._ctl(ctl(start | {"nonce": b"short"})) == "bad_nonce"
         assert n._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce})) == "not_this_run"  # no start
         assert n._ctl(ctl(start)) is None and n._start.nonce == nonce and n._tx_seal is not None
@@ -378,9 +483,14 @@ def test_control_messages_only_the_leaders_start_and_stop_are_obeyed():
     ch = _node("channel", None)  # keyless: reads the sealed start, cannot verify a sealed stop
     assert ch._ctl(ctl(start)) is None and ch._start.sealed
     assert ch._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce})) == "unverifiable"
-    plain = _node("channel", None)
-    assert plain._ctl(ctl(start, auth=None)) is None and not plain._start.sealed
-    assert plain._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce}, auth=None)) is None
+    # the same process never takes one run's start twice (a second node of the same role and session)
+    again = _node("slave", ring)
+    assert again._ctl(ctl(start | {"t": time.time()})) == "replayed_start" and again._start is None
+    plain = _node("channel", None)  # unsealed: a start without its time is taken as before
+    nonce2 = bytes(range(1, 17))
+    assert plain._ctl(ctl({k: v for k, v in start.items() if k != "t"} | {"nonce": nonce2}, auth=None)) is None
+    assert not plain._start.sealed
+    assert plain._ctl(ctl({"cmd": "stop", "leader": "orchestrator", "nonce": nonce2}, auth=None)) is None
     assert plain.stop.is_set()
 
 

@@ -36,7 +36,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import zenoh
 
 from ..core.auth import ENV_KEY, NONCE_LEN, SampleAuth
@@ -44,9 +43,10 @@ from ..core.protocol import Keys
 from ..core.scenario import Scenario, load
 from ..runtime.frontdoor import OutDir, add_controller_args, scenario_for, seconds, warn
 from ..runtime.node import playout_h_arg, publish_start, publish_stop
-from ..runtime.procs import die_with_parent
+from ..runtime.procs import die_with_parent, stop_on_signals
 from ..runtime.rt import add_rt_args, realtime_from_args
 from ..runtime.session import SessionError, SessionOptions, open_session
+from ..runtime.status import StatusReader
 
 EXIT_NOT_READY = 4
 EXIT_CRASHED = 5
@@ -146,24 +146,41 @@ def add_console_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--console-key", type=Path, default=None, metavar="PEM", help="... and its private key")
 
 
+X_M_KEEP = 1000  # operator positions by step kept for the status line's error (Status.x_m)
+
+
 class Status:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.last: dict[str, dict] = {}
         self.x_m: dict[int, float] = {}
         self.mode = ""  # "sealed" or "INSECURE", in front of the line
-        self.unreadable = 0  # status messages that could not be read (orchestrator.json)
+        self.reader = StatusReader(None, "")  # the run's (sealed: set_auth): what it refuses is counted
+        self.take_errors = 0  # status messages that were read but could not be used
+
+    def set_auth(self, auth: SampleAuth | None, session_name: str) -> None:
+        """Sealed runs believe only sealed status from the operator and the slave (a forged `ready`
+        must not start the run); the keyless channel's and monitor's stay plain."""
+        self.reader = StatusReader(auth, session_name)
 
     def on_sample(self, sample: Any) -> None:
         """The Zenoh callback: it counts what it cannot read and never raises into Zenoh."""
+        m = self.reader.read(sample)
+        if m is None:
+            return
         try:
-            m = msgpack.unpackb(sample.payload.to_bytes())
-            if not isinstance(m, dict):  # status is unsealed: anything may arrive there
-                raise TypeError(f"a status message is a {type(m).__name__}, not a map")
             self._take(m)
         except Exception:  # noqa: BLE001 - status is informational
             with self.lock:
-                self.unreadable += 1
+                self.take_errors += 1
+
+    @property
+    def unreadable(self) -> int:
+        """Status messages not used: refused by the reader (by reason in refused()) or unusable."""
+        return self.take_errors + sum(self.reader.counts().values())
+
+    def refused(self) -> dict[str, int]:
+        return self.reader.counts()
 
     def _take(self, m: dict) -> None:
         with self.lock:
@@ -174,6 +191,9 @@ class Status:
                 self.last[role] = m
             if m.get("role") == "operator" and "x_m" in m:
                 self.x_m[int(m["n"])] = float(m["x_m"])
+                if len(self.x_m) > 2 * X_M_KEEP:  # bounded over runs of any length: the line needs the recent ones
+                    for n in sorted(self.x_m)[:-X_M_KEEP]:
+                        del self.x_m[n]
 
     def ready(self, roles: list[str]) -> bool:
         with self.lock:
@@ -375,35 +395,44 @@ class Interrupted(Exception):
 
 
 class _Signals:
-    """SIGINT, SIGTERM and SIGHUP all stop the run cleanly (raise Interrupted in the main thread);
-    held back while children are spawned or stopped, so none is left half started or unstopped."""
+    """SIGINT, SIGTERM and SIGHUP all stop the run cleanly (Interrupted, raised in the main thread at its
+    next check(), every POLL_S); held back while children are spawned or stopped, so none is left half
+    started or unstopped. The signals arrive through procs.stop_on_signals (a thread reads them from the
+    wakeup fd; the Python-level handler does nothing), never a handler that raises or sets an Event
+    itself: a burst of them (PR_SET_PDEATHSIG sends one per exiting thread of a dead parent) cannot
+    interrupt the stop or leave a lock half taken."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self) -> None:
         self.deferred = True
         self.pending: int | None = None
-        self.old = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
+        self.raised = False
+        self.old = {s: signal.getsignal(s) for s in self.SIGNALS}
+        stop_on_signals(self._on_stop, self.SIGNALS)
 
-    def _handler(self, signum: int, _frame: Any) -> None:
-        if self.deferred:
-            self.pending = self.pending or signum
-            return
-        self.deferred = True  # a second signal (SIGHUP after SIGTERM, ...) must not interrupt the stop
-        raise Interrupted(signum)
+    def _on_stop(self, names: list[str]) -> None:  # the signal thread
+        if self.pending is None:
+            self.pending = int(signal.Signals[names[0]])
+
+    def check(self) -> None:
+        """Raise Interrupted once, for the first stop signal, unless held."""
+        if not self.deferred and not self.raised and self.pending is not None:
+            self.deferred = self.raised = True  # a second signal (SIGHUP after SIGTERM) must not interrupt the stop
+            raise Interrupted(self.pending)
 
     def allow(self) -> None:
         self.deferred = False
-        if self.pending is not None:
-            sig, self.pending = self.pending, None
-            raise Interrupted(sig)
+        self.check()
 
     def hold(self) -> None:
         self.deferred = True
 
     def restore(self) -> None:
+        """The handlers from before (after the run: Ctrl-C during the summary interrupts it as usual)."""
+        signal.set_wakeup_fd(-1)
         for s, h in self.old.items():
-            signal.signal(s, h)
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 def _exit_text(rc: int) -> str:
@@ -464,6 +493,7 @@ class _Run:
         # the operator's playout delay, which the slave needs for F_e as felt at the master (in the start)
         self.d_sm = round(a.playout_h / scen.Ts) if a.playout_h not in (None, "auto") else scen.playout_d("sm")
         self.status.mode = "sealed" if self.auth is not None else "INSECURE"
+        self.status.set_auth(self.auth, self.name)
 
     def run_info(self) -> dict:
         """What a monitor, a recorder or a test needs to attach (never the key)."""
@@ -670,6 +700,7 @@ class _Run:
                 self.not_ready = True
                 return False
             time.sleep(POLL_S)
+            self.sig.check()
         return True
 
     def _supervise(self) -> None:
@@ -713,6 +744,7 @@ class _Run:
                 _status(self.status.line(self.scen.Ts))
                 next_line = now + 0.25
             time.sleep(POLL_S)
+            self.sig.check()
 
     def _exited(self, c: _Child) -> None:
         assert c.rc is not None
@@ -796,7 +828,8 @@ class _Run:
                "viewer": None if self.viewer is None else {"pid": self.viewer.proc.pid, "grpc_url": self.viewer.grpc_url,
                                                             "web_url": self.viewer.web_url},
                "events": self.events, "realtime": getattr(self, "realtime", None),
-               "status_unreadable": self.status.unreadable}
+               "status_unreadable": self.status.unreadable,
+               "status_refused": self.status.refused()}
         (self.parts / "orchestrator.json").write_text(json.dumps(doc, indent=2) + "\n")
         from .summary import assemble, print_table
 
@@ -814,19 +847,11 @@ class _Run:
             if code == 0:
                 print(f"the web viewer keeps serving this run at {self.viewer.web_url}; Ctrl-C to stop",
                       file=sys.stderr, flush=True)
-                old = {sg: signal.signal(sg, _interrupt) for sg in (signal.SIGTERM, signal.SIGHUP)}
-                try:
-                    with contextlib.suppress(KeyboardInterrupt):
-                        threading.Event().wait()
-                finally:
-                    for sg, h in old.items():
-                        signal.signal(sg, h)
+                served = threading.Event()  # until SIGINT, SIGTERM or SIGHUP (procs.stop_on_signals)
+                stop_on_signals(lambda _names: served.set())
+                served.wait()
             self.viewer.stop()
         return code
-
-
-def _interrupt(_signum: int, _frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 def _status(line: str) -> None:
