@@ -185,11 +185,12 @@ class ConsoleServer:
     # ---- WebSocket ---------------------------------------------------------------------------------
     async def _handler(self, ws: Any) -> None:
         self.pages += 1
-        role = "control" if self.control is None else "view"
+        # a later page is view-only unless the controlling page's hand has let go (it then takes over)
+        role = "control" if self.control is None or self._hand_free() else "view"
         if role == "control":
             self.control = ws
         await ws.send(json.dumps({"type": "hello", "role": role, "cfg": self.hello}))
-        sender = asyncio.create_task(self._sender(ws))
+        sender = asyncio.create_task(self._sender(ws, role))
         bucket = _Bucket()
         try:
             with contextlib.suppress(Exception):  # a broken connection is a closed page
@@ -202,13 +203,13 @@ class ConsoleServer:
                 self.control = None
                 self.letgo_t = time.monotonic()  # a closed page lets go
 
-    async def _sender(self, ws: Any) -> None:
-        last_n, last_ev, last_role = None, 0, None
+    async def _sender(self, ws: Any, hello_role: str) -> None:
+        last_n, last_ev, last_role = None, 0, hello_role  # a change after the hello is always said
         with contextlib.suppress(Exception):
             while True:
                 await asyncio.sleep(1.0 / SEND_HZ)
                 role = "control" if self.control is ws else "view"
-                if role != last_role and last_role is not None:
+                if role != last_role:
                     await ws.send(json.dumps({"type": "role", "role": role}))
                 last_role = role
                 for ev in list(self.events):
@@ -254,8 +255,7 @@ class ConsoleServer:
         if kind == "drawn":
             return self._drawn(m, in_control)
         if kind == "claim":
-            free = self.control is None or (self.state is not None and self.state.get("hand") == "free")
-            if in_control or not free:
+            if in_control or not (self.control is None or self._hand_free()):
                 return "claim_refused"
             self.control = ws
             return None
@@ -273,6 +273,10 @@ class ConsoleServer:
                 self.on_stop()
             return None
         return self._net(m)
+
+    def _hand_free(self) -> bool:
+        """The hand has let go (the run's latest state says so): control may pass to another page."""
+        return self.state is not None and self.state.get("hand") == "free"
 
     def _hand(self, ws: Any, m: dict) -> str | None:
         x, seq, ts = m.get("x"), m.get("seq"), m.get("ts", math.nan)

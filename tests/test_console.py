@@ -126,6 +126,20 @@ def test_a_flood_is_cut_and_the_page_stays_connected(server):
     assert flood > 0 and BURST <= accepted <= BURST + RATE_HZ * (elapsed + 0.1) + 1, (flood, accepted, elapsed)
 
 
+def test_a_page_that_connects_after_the_hand_let_go_takes_control(server):
+    async def go():
+        async with connect(_ws(server.url)) as a:
+            assert (await _recv_type(a, "hello"))["role"] == "control"
+            server.publish({"type": "state", "n": 1, "hand": "held", "x_m": 0.0})
+            async with connect(_ws(server.url)) as b:
+                assert (await _recv_type(b, "hello"))["role"] == "view"  # the hand holds: view-only
+            server.publish({"type": "state", "n": 2, "hand": "free", "x_m": 0.0})
+            async with connect(_ws(server.url)) as c:
+                assert (await _recv_type(c, "hello"))["role"] == "control"  # let go: the newcomer drives
+                assert (await _recv_type(a, "role"))["role"] == "view"
+    asyncio.run(go())
+
+
 def test_claim_after_the_hand_is_free_and_states_reach_both_pages(server):
     async def go():
         async with connect(_ws(server.url)) as a, connect(_ws(server.url)) as b:
