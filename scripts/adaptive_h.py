@@ -99,6 +99,8 @@ def make_scen(h: float, duration: float, playout: PlayoutConfig | None = None):
 
 
 TUNING: dict = {}  # [playout] overrides (--set key=value)
+SUPERVISOR: dict = {}  # [supervisor] overrides of every run (--sup key=value)
+PHASES = ((0.0, 10.0), (10.0, 10.25), (10.25, 11.15), (11.15, 13.0), (13.0, 16.0), (16.0, 25.0), (25.0, 1e9))
 
 
 def run_case(name: str, mode: str, duration: float, retime: str = "stepwise", check: bool = False) -> dict:
@@ -111,6 +113,8 @@ def run_case(name: str, mode: str, duration: float, retime: str = "stepwise", ch
         scen = make_scen(h_start, duration, PlayoutConfig(h="auto", h_min=TS, h_max=2.0, retime=retime, **TUNING))
     else:
         scen = make_scen(fixed_h(float(delays.max())) if mode in ("max", "freemax") else h_start, duration)
+    if SUPERVISOR:
+        scen = replace(scen, supervisor=replace(scen.supervisor, **SUPERVISOR))
     chan_path = TRACES / f"{name}.toml"
     if mode in ("free", "freemax"):
         level = float(delays[0] if mode == "free" else delays.max())
@@ -133,7 +137,8 @@ def summarize(res, wall_s: float) -> dict:
            "hold_reasons": [e["detail"].split(":")[0] for e in holds],
            "hold_s": sup["slave"]["time_in_state_s"]["HOLD"], "resuming_s": sup["slave"]["time_in_state_s"]["RESUMING"],
            "h_changes": [e for e in events if e["kind"] == "h_changed"], "wall_s": wall_s,
-           "error": tr["error"]}
+           "error": tr["error"], "x_m": tr["x_m"], "x_s": tr["x_s"], "v_s": tr["v_s"],
+           "hold_left_n": [e["n"] for e in sup["slave"]["events"] if e["kind"] == "hold_left"]}
     if "h_ms" in tr:
         out["h_ms"], out["h_sm"] = tr["h_ms"].tolist(), tr["h_sm"].tolist()
     out["h_changes_ms"] = sum(1 for e in out["h_changes"] if e["role"] == "slave")
@@ -157,6 +162,49 @@ def table(rows: dict, retime: str) -> str:
                          f"| {r['max_abs_du_s_N']:.2f} "
                          f"| {r['h_changes_ms']}/{r['h_changes_sm']} |")
     return "\n".join(lines)
+
+
+def phases(rows: dict) -> str:
+    """Where each run's tracking RMS comes from: sum of squared error (m^2) per time span; RMS^2 =
+    sum / steps. The spans fit step-up (before the step, the 3 concealed ticks, the hold, the resume)."""
+    lines = ["| scenario | way | " + " | ".join(f"{a:g}-{b:g} s" if b < 1e9 else f">= {a:g} s" for a, b in PHASES)
+             + " | total (steps) |", "|" + "---|" * (len(PHASES) + 3)]
+    for name, ways in rows.items():
+        for way in ("max", "auto"):
+            err = np.asarray(ways[way]["error"])
+            t = np.arange(err.size) * TS
+            sums = [float(np.sum(err[(t >= a - 1e-9) & (t < b - 1e-9)] ** 2)) for a, b in PHASES]
+            lines.append(f"| {name} | {way} | " + " | ".join(f"{v:.4f}" for v in sums)
+                         + f" | {float(np.sum(err ** 2)):.4f} ({err.size}) |")
+    return "\n".join(lines)
+
+
+def catch_up_bound(run: dict, u_max: float) -> tuple[float, float]:
+    """The least sum of squared error (m^2) any controller could reach from the end of the run's first
+    hold (its slave state then) to the end, with |u_s| <= u_max and the master's whole future known
+    (no delay, no rate limit: a relaxation, so a lower bound), and that plus the run's own sum before."""
+    from scipy.linalg import expm
+    from scipy.optimize import lsq_linear
+
+    n0 = run["hold_left_n"][0]
+    gs = scenario_mod.load("paper-1").model.global_slave  # eq. (4): slave and environment
+    Ac = np.array([[0.0, 1.0], [-gs.K / gs.M, -gs.B / gs.M]])
+    E = expm(np.block([[Ac, np.array([[0.0], [1.0 / gs.M]])], [np.zeros((1, 3))]]) * TS)
+    Ad, bd = E[:2, :2], E[:2, 2]
+    x_m = np.asarray(run["x_m"])[n0:]
+    N = x_m.size
+    X, free, h = np.array([run["x_s"][n0], run["v_s"][n0]]), np.empty(N), np.zeros(N)
+    for i in range(N):  # free response, and the impulse response h[i] of x_s(n0 + i) to u(n0)
+        free[i], X = X[0], Ad @ X
+    q = bd.copy()
+    for i in range(1, N):
+        h[i], q = q[0], Ad @ q
+    G = np.zeros((N, N))
+    for j in range(N):
+        G[j + 1:, j] = h[1:N - j]
+    sol = lsq_linear(G, x_m - free, bounds=(-u_max, u_max))
+    after = float(np.sum((free + G @ sol.x - x_m) ** 2))
+    return after, after + float(np.sum(np.asarray(run["error"])[:n0] ** 2))
 
 
 def figure(run: dict, name: str, duration: float, path: Path) -> None:
@@ -196,10 +244,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--write-traces", action="store_true")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a [playout] parameter of the auto runs (e.g. forget=0.7, up_headroom=0)")
+    p.add_argument("--sup", action="append", default=[], metavar="KEY=VALUE",
+                   help="a [supervisor] parameter of every run (e.g. rejoin_tau_s=2)")
+    p.add_argument("--phases", action="store_true", help="also the squared error per time span")
+    p.add_argument("--bound", type=float, action="append", default=[], metavar="U_MAX",
+                   help="the least RMS any controller with |u_s| <= U_MAX could reach after auto's hold")
     a = p.parse_args(argv)
     for kv in a.set:
         key, val = kv.split("=", 1)
         TUNING[key] = int(val) if key in ("confirm", "up_headroom", "down_hysteresis", "lower_every", "raise_every") else float(val)
+    for kv in a.sup:
+        key, val = kv.split("=", 1)
+        SUPERVISOR[key] = int(val) if key in ("max_conceal", "resume_samples") else float(val)
     if a.write_traces:
         write_traces()
         return 0
@@ -213,13 +269,22 @@ def main(argv: list[str] | None = None) -> int:
             ways[way] = r
         rows[name] = ways
     print(table(rows, a.retime))
+    if a.phases:
+        print(phases(rows))
+    for name, ways in rows.items():
+        for u_max in a.bound if ways["auto"]["hold_left_n"] else ():
+            after, total = catch_up_bound(ways["auto"], u_max)
+            steps = len(ways["auto"]["error"])
+            print(f"  {name}: after auto's hold (tick {ways['auto']['hold_left_n'][0]}), |u_s| <= {u_max:g} N, "
+                  f"master known: sum e^2 >= {after:.4f} m^2, with the run's before {total:.4f} m^2: RMS >= "
+                  f"{np.sqrt(total / steps):.4f} m (h fixed at the maximum: {ways['max']['rms_m']:.4f} m)")
     for name, ways in rows.items():
         for e in ways["auto"]["h_changes"]:
             print(f"  {name}: t = {e['t_s']:.2f} s {e['role']}: {e['detail']}")
     if a.figure is not None and "step-up" in rows:
         figure(rows["step-up"], "step-up", a.duration, a.figure)
     if a.json is not None:
-        slim = {n: {w: {k: v for k, v in r.items() if k not in ("error", "h_ms", "h_sm")} for w, r in ways.items()}
+        slim = {n: {w: {k: v for k, v in r.items() if k not in ("error", "h_ms", "h_sm", "x_m", "x_s", "v_s")} for w, r in ways.items()}
                 for n, ways in rows.items()}
         a.json.write_text(json.dumps(slim, indent=1))
     return 0

@@ -63,6 +63,7 @@ class SupervisorConfig:
     resume_u_budget_N: float = 4.2  # N: the return advances only while |u_s| stays within this
     felt_ramp_s: float = 0.5       # s: the operator's felt force fades to 0 (and back) within this
     late_memory_s: float = 2.0     # s: late arrivals this recent make a hold "delay beyond h"
+    rejoin_tau_s: float = 0.0      # s: > 0 also shrinks the rejoin offset with this time constant (0: off)
 
     def validate(self) -> None:
         problems = []
@@ -78,6 +79,9 @@ class SupervisorConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 problems.append(f"{name} = {v!r} must be a number > 0")
+        v = self.rejoin_tau_s
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            problems.append(f"rejoin_tau_s = {v!r} must be a number >= 0 (s; 0: the master's own decay only)")
         if problems:
             raise ValueError("invalid [supervisor]: " + "; ".join(problems))
 
@@ -117,20 +121,23 @@ class Rejoin:
     moves as the master model's own free motion, delta(n+1) = A_m delta(n), so the offset seen over
     the DGPC's horizon (A_m^(d+j) delta(n)) is exactly the offset it will see at later ticks: the
     controller tracks a master that merely started elsewhere, with the damping of the master itself
-    (poles of eq. 1), never a jump. The supervisor is TRACKING again once the offset on the reference
+    (poles of eq. 1), never a jump. rejoin_tau_s > 0 (off by default) multiplies delta by
+    exp(-Ts / tau) each period on top of that: a faster rejoin (the horizon then sees more offset than
+    will be applied, the command is larger; docs/adaptive-h.md measures both). The supervisor is TRACKING again once the offset on the reference
     is below 1 mm and 1 mm/s (and the gain is back); the residual decays on, then is dropped."""
 
-    def __init__(self, n0: int, delta0: np.ndarray, A: np.ndarray, d: int):
+    def __init__(self, n0: int, delta0: np.ndarray, A: np.ndarray, d: int, shrink: float = 1.0):
         self.n0 = n0
+        self.shrink = shrink  # per period, on top of A (rejoin_tau_s: exp(-Ts / tau); 1: off)
         self.delta = np.asarray(delta0, float).copy()
         self.A = A
         self.Ad_pow = np.linalg.matrix_power(A, d)
 
     @classmethod
-    def plan(cls, n0: int, dx: float, dv: float, master: Any, d: int) -> Rejoin:
+    def plan(cls, n0: int, dx: float, dv: float, master: Any, d: int, shrink: float = 1.0) -> Rejoin:
         A = master.Ad
         delta0 = np.linalg.solve(np.linalg.matrix_power(A, d), np.array([dx, dv]))
-        return cls(n0, delta0, A, d)
+        return cls(n0, delta0, A, d, shrink)
 
     def on_reference(self) -> np.ndarray:
         """The offset on the controller's reference now (position, velocity)."""
@@ -147,6 +154,8 @@ class Rejoin:
 
     def advance(self) -> None:
         self.delta = self.A @ self.delta
+        if self.shrink != 1.0:
+            self.delta *= self.shrink
 
 
 def event(n: int, Ts: float, role: str, kind: str, detail: str) -> dict[str, Any]:
@@ -382,7 +391,9 @@ class SlaveSide:
         else:  # a baseline tracks the delayed sample itself
             X_ref, d = ms.X, 0
             v_ref = float(X_ref[1])
-        return Rejoin.plan(n, x_s - float(X_ref[0]), v_s - v_ref, self.conceal.model, d)
+        tau = self.cfg.rejoin_tau_s
+        shrink = math.exp(-self.Ts / tau) if tau > 0 else 1.0
+        return Rejoin.plan(n, x_s - float(X_ref[0]), v_s - v_ref, self.conceal.model, d, shrink)
 
     def summary(self) -> dict[str, Any]:
         s = self.sup.summary()
