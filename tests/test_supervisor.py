@@ -24,6 +24,7 @@ from teleop.shared.core.supervisor import (
     TRACKING,
     HoldLaw,
     LinkSupervisor,
+    Rejoin,
     OperatorSide,
     SupervisorConfig,
 )
@@ -160,7 +161,7 @@ def test_disabled_supervisor_never_holds():
     ("enabled", "yes"), ("max_conceal", -1), ("max_conceal", 2.5), ("max_conceal", True),
     ("resume_samples", 0), ("resume_samples", 1.0), ("hold_omega", 0.0), ("hold_omega", float("nan")),
     ("resume_R_factor", -1.0), ("resume_gain_s", float("inf")), ("resume_u_budget_N", "4"),
-    ("felt_ramp_s", 0), ("late_memory_s", -2.0),
+    ("felt_ramp_s", 0), ("late_memory_s", -2.0), ("rejoin_tau_s", -1.0), ("rejoin_tau_s", float("nan")),
 ])
 def test_supervisor_config_refuses_bad_values(field, value):
     cfg = replace(SupervisorConfig(), **{field: value})
@@ -524,6 +525,40 @@ def test_long_master_to_slave_gap_holds_still(paper1):
         assert len(disp) == 1 and disp[0] <= 0.01, (t0, disp)
         holds = _segments(r.traces["state"] == STATE_CODE[HOLD])
         assert [b - a for a, b in holds] == [99]
+
+
+def test_rejoin_tau_shrinks_the_offset_by_exp_minus_ts_over_tau_on_top_of_the_master(paper1):
+    """rejoin_tau_s: delta(n+1) = exp(-Ts / tau) A_m delta(n), against the matrix power computed here."""
+    master = MasterConcealer(paper1.model, TS).model
+    A = np.asarray(master.Ad)
+    r0 = Rejoin.plan(0, 0.3, -0.5, master, 6)
+    r1 = Rejoin.plan(0, 0.3, -0.5, master, 6, shrink=np.exp(-TS / 2.0))
+    d0 = r0.delta.copy()
+    for _ in range(40):
+        r0.advance()
+        r1.advance()
+    np.testing.assert_allclose(r0.delta, np.linalg.matrix_power(A, 40) @ d0, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(r1.delta, np.exp(-40 * TS / 2.0) * r0.delta, rtol=1e-12, atol=1e-15)
+    # at the start both put the reference on the slave: A^d delta0 = the offset asked for
+    np.testing.assert_allclose(np.linalg.matrix_power(A, 6) @ d0, [0.3, -0.5], atol=1e-12)
+
+
+def test_rejoin_tau_shortens_the_resume_after_a_gap_within_the_limits(paper1):
+    """A 1 s master->slave gap at 10 s (fast motion): the default rejoin decays with the master's own
+    poles (RESUMING 13.25 s measured), rejoin_tau_s = 2 s in about half (6.85 s), with a lower tracking
+    RMS from the gap on (0.095 vs 0.129 m); the actuator limits hold (|u_s| <= 10 N, |du_s| <= 2 N per
+    period; max |u_s| 4.04 N in both, at 11.35 s as the resume begins)."""
+    chan = _gap_channel(paper1, "ms", 20, 10.0)
+    runs = {tau: simulate(replace(paper1, supervisor=replace(paper1.supervisor, rejoin_tau_s=tau)),
+                          check=False, poles=False, channel=chan) for tau in (0.0, 2.0)}
+    resuming = {tau: r.supervisor["slave"]["time_in_state_s"][RESUMING] for tau, r in runs.items()}
+    err = {tau: rms(r.traces["error"][round(10.0 / TS):]) for tau, r in runs.items()}
+    assert resuming[2.0] < 0.6 * resuming[0.0], resuming
+    assert err[2.0] < 0.8 * err[0.0], err
+    for r in runs.values():
+        assert r.supervisor["slave"]["state"] == TRACKING
+        assert np.abs(r.traces["u_s"]).max() <= 10.0 + 1e-9
+        assert np.abs(np.diff(r.traces["u_s"])).max() <= 40.0 * TS + 1e-9
 
 
 def test_the_design_before_the_supervisor_fails_these_bounds(paper1, bounds):
