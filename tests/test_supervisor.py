@@ -24,8 +24,8 @@ from teleop.shared.core.supervisor import (
     TRACKING,
     HoldLaw,
     LinkSupervisor,
-    Rejoin,
     OperatorSide,
+    Rejoin,
     SupervisorConfig,
 )
 
