@@ -4,6 +4,8 @@
     .venv/bin/python scripts/adaptive_h.py --figure docs/figures/adaptive-h-step-up.png
     .venv/bin/python scripts/adaptive_h.py --only step-up --duration 20 --retime at-once
     .venv/bin/python scripts/adaptive_h.py --write-traces        # regenerate scenarios/adaptive-h/*
+    .venv/bin/python scripts/adaptive_h.py --only step-up,hand-over --phases --bound 4.695   # where the RMS comes from
+    .venv/bin/python scripts/adaptive_h.py --sup rejoin_tau_s=2  # a [supervisor] setting for every run
 
 For each scenario (a channel config with a per-sample delay trace, both directions, in
 scenarios/adaptive-h/), paper-1 runs offline (`teleop sim --channel-config`'s loop) three ways:
