@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -18,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 from teleop.shared.runtime.telemetry import FIELDS, TelemetryBuffer, TelemetryError, unpack
-from teleop.shared.views.monitor_core import RAIL_Y, SceneScale, TrackingMatcher, scene_items, spring
+from teleop.shared.views.monitor_core import RAIL_Y, SceneScale, TrackingMatcher, Workspace, scene_items, spring
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
@@ -128,6 +129,18 @@ def test_scene_geometry_in_metres() -> None:
     assert items["slave_forces"]["arrows"][0][1] == (pytest.approx(0.0375), 0.0)
     pts = spring(0.15, -0.12)
     assert tuple(pts[0]) == (0.0, -0.12) and tuple(pts[-1]) == (0.15, -0.12)  # anchor at the origin to the tool
+    # Rerun's 2D view has y pointing down: the master's rail is the top one, as the panel's title says
+    assert RAIL_Y["master"] < 0 < RAIL_Y["slave"]
+
+
+def test_the_workspace_holds_the_motion_the_anchor_and_a_label_margin() -> None:
+    ws = Workspace.around(-0.69, 1.0)  # paper-1's reach in teleop sim
+    assert ws.x == (pytest.approx(-0.94), pytest.approx(1.25)) and ws.y == (-0.3, 0.3)
+    assert ws.holds(1.0) and ws.holds(-0.69) and not ws.holds(1.2)
+    assert Workspace.around(0.2, 0.6).x == (pytest.approx(-0.25), pytest.approx(0.85))  # x = 0 stays in view
+    g = ws.grown(2.0)  # a live motion beyond the scenario's: wider, and 2.0 m is inside with its margin
+    assert g.holds(2.0) and g.x[0] == pytest.approx(ws.x[0]) and g.x[1] > 2.25
+    assert ws.rail == (pytest.approx(-0.815), pytest.approx(1.125))
 
 
 # ------------------------------------------------------------------------------------- real runs
@@ -152,6 +165,21 @@ def _entities(path: Path) -> dict[str, int]:
         for c in rd.stream(store=st).collect().stream():
             n[c.entity_path] = n.get(c.entity_path, 0) + c.num_rows
     return n
+
+
+def _texts(path: Path, entity: str) -> list[str]:
+    """The TextDocument texts logged at ``entity``, in step order."""
+    from rerun.chunk import RrdReader
+
+    rd = RrdReader(path)
+    got: list[tuple[int, str]] = []
+    for st in rd.recordings():
+        for c in rd.stream(store=st).collect().stream():
+            if c.entity_path == entity and not c.is_static:
+                b = c.to_record_batch()
+                for k, t in zip(b.column("step").to_pylist(), b.column("TextDocument:text").to_pylist(), strict=True):
+                    got.append((k, t[0] if isinstance(t, list) else t))
+    return [t for _, t in sorted(got, key=lambda kt: kt[0])]
 
 
 def test_the_monitor_recording_holds_traces_tracking_scene_events(tmp_path: Path) -> None:
@@ -189,6 +217,19 @@ def test_the_monitor_recording_holds_traces_tracking_scene_events(tmp_path: Path
                 "/scene/master_predicted", "/scene/master_forces", "/scene/slave_forces"):
         assert ents.get(ent, 0) >= 6.0 / 0.1 - 5, (ent, ents.get(ent))  # 10 Hz of step time
     assert ents["/scene/rails"] >= 1 and ents["/scenario"] == 1 and ents["/metrics"] >= 2
+    # the scene is framed on the whole workspace: every position of both devices and the anchor at 0 lie
+    # inside the blueprint's fixed bounds, with the label margin, and the frame is not much wider
+    from teleop.shared.views.rerun_log import read_scene_bounds
+
+    (x0, x1), (y0, y1) = read_scene_bounds(out / "recording.rrd")[-1]
+    xs = np.concatenate([op["x_m"], sl["x_s"], [0.0]])
+    assert x0 <= xs.min() - 0.2 and xs.max() + 0.2 <= x1 and x1 - x0 <= np.ptp(xs) + 0.6, (x0, x1, xs.min(), xs.max())
+    assert (y0, y1) == (-0.3, 0.3) and y0 < RAIL_Y["master"] - 0.05 and RAIL_Y["slave"] + 0.05 < y1
+    # the metrics panel follows the run: before the final one, texts that count steps already
+    texts = _texts(out / "recording.rrd", "/metrics")
+    so_far = [t for t in texts if t.startswith("## Metrics so far")]
+    assert sum(t.startswith("## Final metrics") for t in texts) == 1 and len(so_far) >= 4, texts
+    assert sum(bool(re.search(r"over [1-9]\d* steps", t)) for t in so_far) >= 3, so_far
     # the supervisor's events (loss makes it conceal and hold) reached the text log
     kinds = {e["kind"] for e in s["events"] if e["role"] == "slave"}
     assert kinds and ents.get("/events/slave", 0) >= 1, (kinds, ents)

@@ -38,7 +38,14 @@ from ..runtime.frontdoor import add_controller_args, seconds
 from ..runtime.procs import stop_on_signals
 from ..runtime.session import SessionError, SessionOptions, open_session
 from ..runtime.telemetry import FIELDS, TelemetryError, telemetry_key, unpack
-from .monitor_core import SceneScale, TrackingMatcher, metrics_markdown, scenario_markdown, scene_items
+from .monitor_core import (
+    SceneScale,
+    TrackingMatcher,
+    Workspace,
+    metrics_markdown,
+    scenario_markdown,
+    scene_items,
+)
 
 CYCLE_S = 0.1      # how often the queue is drained
 SEND_EVERY = 10    # cycles per send (1 s): fewer, larger chunks (a software-rendered web viewer ingests per chunk)
@@ -144,16 +151,18 @@ class Monitor:
         F = scen.force(np.arange(scen.steps) * self.Ts)
         self.F_ref = max(float(abs(F).max()) if len(F) else 1.0, 1e-6)
         self.scale = SceneScale.for_forces(self.F_ref)
-        self.rail = self.scale.rail_m
+        self.workspace = scenario_workspace(scen)
         rl.log_styles(rec, rl.ENTITIES)
-        rl.log_scene_static(rec, self.rail)
+        rl.log_scene_static(rec, self.workspace.rail)
         rec.log("/scenario", rl.rr.TextDocument(scenario_markdown(scen), media_type="text/markdown"), static=True)
         self._metrics(final=False, k=0)
         self._blueprint()
 
     # ---- output ---------------------------------------------------------------------------------
     def _blueprint(self) -> None:
-        self.rec.send_blueprint(self.rl.blueprint(self.window_s, counters=self.moved))
+        ws = self.workspace
+        self.rec.send_blueprint(self.rl.blueprint(self.window_s, counters=self.moved,
+                                                  ranges={"scene_x": ws.x, "scene_y": ws.y}))
 
     def _metrics(self, final: bool, k: int) -> None:
         m: dict[str, Any] = {"steps": self.match.n, "rms_error_m": self.match.rms, "max_error_m": self.match.max_abs,
@@ -187,6 +196,8 @@ class Monitor:
             elif kind.startswith(("tx:", "rx:")):
                 self._sample(kind[:2], kind[3:], payload, t_arr, cols)
         self.counts["scalars"] += cols.send(self.rec, self.Ts)
+        if self.match.n != self.metrics.get("steps"):  # the panel follows the run (once per send)
+            self._metrics(final=False, k=max(self.match._newest, 0))
         scene = self.rl.SceneColumns()
         for n in sorted(touched):
             if n >= self.scene_next and n in self.rows["operator"] and n in self.rows["slave"]:
@@ -284,10 +295,13 @@ class Monitor:
 
     def _scene(self, n: int, scene: Any) -> None:
         items = scene_items(self.rows["operator"][n], self.rows["slave"][n], self.scale)
-        xs = [abs(it["center"][0]) for it in items.values() if it.get("kind") == "box"]
-        if xs and max(xs) > 0.9 * self.rail:  # the motion left the rails: longer rails
-            self.rail = 1.5 * max(xs)
-            self.rl.log_scene_static(self.rec, self.rail)
+        xs = [it["center"][0] for it in items.values() if it.get("kind") == "box"]
+        out = [x for x in xs if not self.workspace.holds(x)]
+        if out:  # the motion left the scenario's range (an override, a console): wider bounds, longer rails
+            for x in out:
+                self.workspace = self.workspace.grown(x)
+            self.rl.log_scene_static(self.rec, self.workspace.rail)
+            self._blueprint()
         scene.add(n, items)
 
     def _trim(self) -> None:
@@ -456,6 +470,30 @@ def _cpu_s() -> float:
 
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
+
+
+WORKSPACE_SIM_STEPS = 4000  # steps of `teleop sim` run at the start for the scene's bounds (at most ~1.5 s here)
+
+
+def scenario_workspace(scen: Any) -> Workspace:
+    """The scene's fixed bounds: the range x_m, x_s and x̂_m reach in ``teleop sim`` of the scenario's
+    first WORKSPACE_SIM_STEPS steps (monitor_core.Workspace adds the anchor and the margins); the
+    monitor widens them if the live motion goes further. A scenario that cannot be simulated: ±0.5 m."""
+    from dataclasses import replace
+
+    from ..core.sim import simulate
+
+    try:
+        n = min(scen.steps, WORKSPACE_SIM_STEPS)
+        tr = simulate(replace(scen, duration=n * scen.Ts), check=False).traces
+        xs = np.concatenate([np.asarray(tr[k], dtype=float) for k in ("x_m", "x_s", "x_m_pred") if k in tr])
+        xs = xs[np.isfinite(xs)]
+        if len(xs):
+            return Workspace.around(float(xs.min()), float(xs.max()))
+    except Exception as e:  # noqa: BLE001 - a view's bounds, not a reason to lose the recording
+        print(f"teleop monitor: the scene's bounds without teleop sim ({e}): ±0.5 m, widened as the run goes",
+              file=sys.stderr)
+    return Workspace.around(-0.5, 0.5)
 
 
 def _vs_sim(scen: Any, x_s: dict[int, float]) -> float | None:

@@ -104,7 +104,10 @@ class TrackingMatcher:
 
 # ------------------------------------------------------------------------------ scene geometry
 
-RAIL_Y = {"master": 0.12, "slave": -0.12}  # m: the two rails, drawn one above the other
+# m: the two rails. Rerun's 2D view has y pointing DOWN (image convention), so the master's rail at
+# y < 0 is the top one on screen and the slave's at y > 0 the bottom one, as the panel title says.
+RAIL_Y = {"master": -0.12, "slave": 0.12}
+SCENE_Y = (-0.3, 0.3)  # m: the scene's fixed vertical bounds (both rails, boxes, arrows and labels)
 BOX = (0.03, 0.05)  # m: width, height of the handle and the tool
 
 
@@ -119,6 +122,40 @@ class SceneScale:
     def for_forces(cls, F_max_N: float, rail_m: float = 0.5) -> SceneScale:
         # the largest operator force draws as 0.15 m: visible, never longer than the rails are apart
         return cls(0.15 / F_max_N if F_max_N > 0 else 0.05, rail_m)
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """The scene's fixed visual bounds in metres (docs/rerun.md "Scene"): x from the range the
+    scenario's motion reaches (x_m, x_s, x̂_m of ``teleop sim``) and the spring's anchor at 0, plus a
+    margin for the box labels; y the two rails (SCENE_Y)."""
+
+    x: tuple[float, float]
+    y: tuple[float, float] = SCENE_Y
+
+    MARGIN_M = 0.25  # m each side: the half-box and the label "master x_m +0.000 m" stay inside the frame
+
+    @classmethod
+    def around(cls, lo: float, hi: float) -> Workspace:
+        lo, hi = min(lo, 0.0), max(hi, 0.0)  # the anchor at x = 0 is always in view
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            lo, hi = -0.5, 0.5
+        return cls((lo - cls.MARGIN_M, hi + cls.MARGIN_M))
+
+    def holds(self, x: float) -> bool:
+        """Whether a device at x is in view with its label (the margin kept)."""
+        return self.x[0] + 0.5 * self.MARGIN_M <= x <= self.x[1] - 0.5 * self.MARGIN_M
+
+    def grown(self, x: float) -> Workspace:
+        """The bounds grown to hold x (the motion left the scenario's range: a live run's override)."""
+        lo, hi = self.x[0] + self.MARGIN_M, self.x[1] - self.MARGIN_M
+        span = max(hi - lo, 0.2)
+        return Workspace.around(min(lo, x - 0.25 * span), max(hi, x + 0.25 * span))
+
+    @property
+    def rail(self) -> tuple[float, float]:
+        """The rails' extent: the workspace less half the margin at each end."""
+        return (self.x[0] + 0.5 * self.MARGIN_M, self.x[1] - 0.5 * self.MARGIN_M)
 
 
 def spring(x_tool: float, y: float, coils: int = 8, amp: float = 0.015) -> np.ndarray:

@@ -141,11 +141,11 @@ COUNTER_PATHS = tuple(f"/network/{d}/{c}" for d in DIRECTIONS for c in COUNTS)
 
 
 def _scene_column(rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
-    """Left: the spatial scene over the scenario, metrics and events."""
+    """Left: the spatial scene (fixed bounds: the scenario's workspace, monitor_core.Workspace) over the
+    scenario, metrics and events."""
     return rrb.Vertical(
-        rrb.Spatial2DView(name="Scene [m]: master (top) and slave (bottom) rails", origin="/scene",
-                          visual_bounds=rrb.VisualBounds2D(x_range=rg.get("scene_x", (-0.55, 0.55)),
-                                                           y_range=(-0.3, 0.3))),
+        rrb.Spatial2DView(name="Scene [m]: master (top rail) and slave (bottom rail)", origin="/scene",
+                          visual_bounds=scene_bounds(rg)),
         rrb.Horizontal(
             rrb.TextDocumentView(name="Scenario", origin="/scenario"),
             rrb.TextDocumentView(name="Metrics", origin="/metrics"),
@@ -155,6 +155,11 @@ def _scene_column(rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
         row_shares=[3.0, 2.2, 1.3],
         name="Scene",
     )
+
+
+def scene_bounds(rg: Mapping[str, tuple[float, float]]) -> rrb.VisualBounds2D:
+    """The scene's visual bounds: ``scene_x`` and ``scene_y`` of the ranges (metres), else ±0.55 x ±0.3 m."""
+    return rrb.VisualBounds2D(x_range=rg.get("scene_x", (-0.55, 0.55)), y_range=rg.get("scene_y", (-0.3, 0.3)))
 
 
 def _physics_column(w: float | None, rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
@@ -178,48 +183,44 @@ def _physics_column(w: float | None, rg: dict[str, tuple[float, float]]) -> rrb.
     )
 
 
-def _diagnostics_column(w: float | None, counters: Iterable[str]) -> rrb.Vertical:
-    """Right: delay, samples held, the counters that moved, timing, clock, supervisor."""
+def _diagnostics_column(w: float | None, counters: Iterable[str]) -> rrb.Tabs:
+    """Right, two tabs. "Network" (shown): one-way delay, the counters that moved, the supervisor's state.
+    "Developer": samples held in the jitter buffers, period error and missed deadlines, the clock
+    estimate (noise at this scale for anyone but a developer)."""
 
     def net(kind: str) -> list[str]:
         return [f"/network/{d}/{kind}" for d in DIRECTIONS]
 
     moved = [c for c in COUNTER_PATHS if c in set(counters)]
-    diag = [
-        _view("One-way delay [s]", net("delay"), window_s=w, legend="LeftBottom"),
-        _view("Jitter buffer: samples held", net("buffer_depth"), window_s=w, legend="LeftBottom"),
-    ]
+    user: list[rrb.Container | rrb.View] = [_view("One-way delay [s]", net("delay"), window_s=w, legend="LeftBottom")]
     if moved:
-        diag.append(_view("Counts (the ones that moved)", moved, window_s=w, legend="LeftTop"))
-    diag += [
-        rrb.Horizontal(
-            _view("Period error [ms]", [f"/timing/{r}/period_error_ms" for r in ROLES], window_s=w,
-                  legend="LeftTop"),
-            _view("Missed deadlines", [f"/timing/{r}/missed" for r in ROLES], window_s=w, legend="LeftTop"),
-            name="Timing",
-        ),
-        rrb.Horizontal(
-            _view("Clock offset / bound [s]", ["/clock/offset", "/clock/bound"], window_s=w, legend="LeftBottom"),
-            _view("Clock skew [ppm]", ["/clock/skew_ppm"], window_s=w, legend=None),
-            name="Clock",
-        ),
-        _view("Supervisor: 0 track 1 conceal 2 hold 3 resume",
-              ["/supervisor/slave_state", "/supervisor/operator_state"], window_s=w, legend="LeftTop",
-              y=(-0.2, 3.2)),
+        user.append(_view("Counts (the ones that moved)", moved, window_s=w, legend="LeftTop"))
+    user.append(_view("Supervisor: 0 track 1 conceal 2 hold 3 resume",
+                      ["/supervisor/slave_state", "/supervisor/operator_state"], window_s=w, legend="LeftTop",
+                      y=(-0.2, 3.2)))
+    dev = [
+        _view("Jitter buffer: samples held", net("buffer_depth"), window_s=w, legend="LeftBottom"),
+        _view("Period error [ms]", [f"/timing/{r}/period_error_ms" for r in ROLES], window_s=w, legend="LeftTop"),
+        _view("Missed deadlines", [f"/timing/{r}/missed" for r in ROLES], window_s=w, legend="LeftTop"),
+        _view("Clock offset / bound [s]", ["/clock/offset", "/clock/bound"], window_s=w, legend="LeftBottom"),
+        _view("Clock skew [ppm]", ["/clock/skew_ppm"], window_s=w, legend=None),
     ]
-    return rrb.Vertical(*diag, name="Network & timing")
+    return rrb.Tabs(rrb.Vertical(*user, name="Network"), rrb.Vertical(*dev, name="Developer"), active_tab=0,
+                    name="Network & timing")
 
 
 def blueprint(window_s: float | None = None, counters: Iterable[str] = (),
               ranges: Mapping[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
     """Viewer layout (docs/rerun.md): left the spatial scene over the scenario, metrics and events;
     middle the physics (positions with the delayed master, forces, tracking error, control);
-    right the diagnostics (delay, samples held, the counters that moved, timing, clock, supervisor).
+    right two tabs: "Network" (delay, the counters that moved, supervisor) and "Developer" (samples held,
+    timing, clock).
 
     ``window_s``: show only the last ``window_s`` seconds before the time cursor (live use); None
     shows the whole run. ``counters``: the counter paths to show (the monitor passes those that
     moved, re-sending the blueprint when one starts to). ``ranges``: fixed y ranges by panel key
-    ("positions", "forces", "tracking", "u_s") where the scenario bounds them.
+    ("positions", "forces", "tracking", "u_s") where the scenario bounds them, and the scene's fixed
+    visual bounds "scene_x", "scene_y" (the workspace, monitor_core.Workspace).
     """
     w = window_s
     rg = dict(ranges or {})
@@ -629,6 +630,25 @@ def read_scalars(path: str | Path) -> RrdScalars:
     return out
 
 
+def read_scene_bounds(path: str | Path) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+    """The 2D visual bounds (x_range, y_range) in the .rrd's blueprints, in the order sent (the last one
+    is what the viewer shows); tests read the scene's framing back with this."""
+    from rerun.chunk import RrdReader
+
+    out = []
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = RrdReader(path)
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store).collect().stream():
+            batch = chunk.to_record_batch()
+            if "VisualBounds2D:range" in batch.schema.names:
+                for row in batch.column("VisualBounds2D:range").to_pylist():
+                    for r in row or []:
+                        out.append((tuple(r["x_range"]), tuple(r["y_range"])))
+    return out
+
+
 # ---------------------------------------------------------------------------------------- demo
 
 
@@ -777,11 +797,11 @@ class SceneColumns:
         self.rows = {}
 
 
-def log_scene_static(rec: rr.RecordingStream, rail_m: float) -> None:
-    """Rails and the spring's anchor at the origin (static)."""
+def log_scene_static(rec: rr.RecordingStream, rail: tuple[float, float]) -> None:
+    """Rails over ``rail`` = (x_min, x_max) metres and the spring's anchor at the origin (static)."""
     from .monitor_core import RAIL_Y
 
-    strips = [[(-rail_m, y), (rail_m, y)] for y in RAIL_Y.values()]
+    strips = [[(rail[0], y), (rail[1], y)] for y in RAIL_Y.values()]
     rec.log("/scene/rails", rr.LineStrips2D(strips, colors=[GRAY, GRAY], radii=0.001), static=True)
     y = RAIL_Y["slave"]
     rec.log("/scene/anchor", rr.LineStrips2D([[(0.0, y - 0.04), (0.0, y + 0.04)]], colors=[GRAY], radii=0.003),
