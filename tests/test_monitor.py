@@ -19,7 +19,15 @@ import msgpack
 import numpy as np
 import pytest
 from teleop.shared.runtime.telemetry import FIELDS, TelemetryBuffer, TelemetryError, unpack
-from teleop.shared.views.monitor_core import RAIL_Y, SceneScale, TrackingMatcher, Workspace, scene_items, spring
+from teleop.shared.views.monitor_core import (
+    RAIL_Y,
+    SCENE_Y,
+    SceneScale,
+    TrackingMatcher,
+    Workspace,
+    scene_items,
+    spring,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
@@ -135,7 +143,7 @@ def test_scene_geometry_in_metres() -> None:
 
 def test_the_workspace_holds_the_motion_the_anchor_and_a_label_margin() -> None:
     ws = Workspace.around(-0.69, 1.0)  # paper-1's reach in teleop sim
-    assert ws.x == (pytest.approx(-0.94), pytest.approx(1.25)) and ws.y == (-0.3, 0.3)
+    assert ws.x == (pytest.approx(-0.94), pytest.approx(1.25)) and ws.y == SCENE_Y
     assert ws.holds(1.0) and ws.holds(-0.69) and not ws.holds(1.2)
     assert Workspace.around(0.2, 0.6).x == (pytest.approx(-0.25), pytest.approx(0.85))  # x = 0 stays in view
     g = ws.grown(2.0)  # a live motion beyond the scenario's: wider, and 2.0 m is inside with its margin
@@ -224,7 +232,7 @@ def test_the_monitor_recording_holds_traces_tracking_scene_events(tmp_path: Path
     (x0, x1), (y0, y1) = read_scene_bounds(out / "recording.rrd")[-1]
     xs = np.concatenate([op["x_m"], sl["x_s"], [0.0]])
     assert x0 <= xs.min() - 0.2 and xs.max() + 0.2 <= x1 and x1 - x0 <= np.ptp(xs) + 0.6, (x0, x1, xs.min(), xs.max())
-    assert (y0, y1) == (-0.3, 0.3) and y0 < RAIL_Y["master"] - 0.05 and RAIL_Y["slave"] + 0.05 < y1
+    assert (y0, y1) == SCENE_Y and y0 < RAIL_Y["master"] - 0.05 and RAIL_Y["slave"] + 0.05 < y1
     # the metrics panel follows the run: before the final one, texts that count steps already
     texts = _texts(out / "recording.rrd", "/metrics")
     so_far = [t for t in texts if t.startswith("## Metrics so far")]

@@ -106,9 +106,9 @@ class TrackingMatcher:
 
 # m: the two rails. Rerun's 2D view has y pointing DOWN (image convention), so the master's rail at
 # y < 0 is the top one on screen and the slave's at y > 0 the bottom one, as the panel title says.
-RAIL_Y = {"master": -0.12, "slave": 0.12}
-SCENE_Y = (-0.3, 0.3)  # m: the scene's fixed vertical bounds (both rails, boxes, arrows and labels)
-BOX = (0.03, 0.05)  # m: width, height of the handle and the tool
+RAIL_Y = {"master": -0.2, "slave": 0.2}
+SCENE_Y = (-0.45, 0.45)  # m: the scene's fixed vertical bounds (both rails, boxes, arrows and labels)
+BOX = (0.06, 0.09)  # m: width, height of the handle and the tool
 
 
 @dataclass(frozen=True)
@@ -133,7 +133,7 @@ class Workspace:
     x: tuple[float, float]
     y: tuple[float, float] = SCENE_Y
 
-    MARGIN_M = 0.25  # m each side: the half-box and the label "master x_m +0.000 m" stay inside the frame
+    MARGIN_M = 0.25  # m each side: the half-box and the label "master +0.000 m" stay inside the frame
 
     @classmethod
     def around(cls, lo: float, hi: float) -> Workspace:
@@ -188,7 +188,7 @@ def scene_items(m: dict[str, float], s: dict[str, float], sc: SceneScale) -> dic
 
     x_m, x_s = fin(m, "x_m"), fin(s, "x_s")
     if x_m is not None:
-        out["master"] = {"kind": "box", "center": (x_m, ym), "size": (w, h), "label": f"master x_m {x_m:+.3f} m"}
+        out["master"] = {"kind": "box", "center": (x_m, ym), "size": (w, h), "label": f"master {x_m:+.3f} m"}
         arrows = []
         for name, key, dy in (("F_h", "F_h", 0.012), ("F_e felt", "F_e_felt", -0.012)):
             F = fin(m, key)
@@ -196,7 +196,7 @@ def scene_items(m: dict[str, float], s: dict[str, float], sc: SceneScale) -> dic
                 arrows.append(((x_m, ym + h / 2 + 0.01 + dy), (F * sc.m_per_N, 0.0), f"{name} {F:+.2f} N"))
         out["master_forces"] = {"kind": "arrows", "arrows": arrows}
     if x_s is not None:
-        out["slave"] = {"kind": "box", "center": (x_s, ys), "size": (w, h), "label": f"slave x_s {x_s:+.3f} m"}
+        out["slave"] = {"kind": "box", "center": (x_s, ys), "size": (w, h), "label": f"slave {x_s:+.3f} m"}
         F_e = fin(s, "F_e")
         if F_e is not None:
             out["environment"] = {"kind": "strip", "points": spring(x_s, ys), "F_e": F_e}

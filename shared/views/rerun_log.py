@@ -152,14 +152,14 @@ def _scene_column(rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
             name="Text",
         ),
         rrb.TextLogView(name="Events", origin="/events"),
-        row_shares=[3.0, 2.2, 1.3],
+        row_shares=[2.4, 2.8, 1.3],  # the scene's frame is wide and low: the text gets the height
         name="Scene",
     )
 
 
 def scene_bounds(rg: Mapping[str, tuple[float, float]]) -> rrb.VisualBounds2D:
-    """The scene's visual bounds: ``scene_x`` and ``scene_y`` of the ranges (metres), else ±0.55 x ±0.3 m."""
-    return rrb.VisualBounds2D(x_range=rg.get("scene_x", (-0.55, 0.55)), y_range=rg.get("scene_y", (-0.3, 0.3)))
+    """The scene's visual bounds: ``scene_x`` and ``scene_y`` of the ranges (metres), else ±0.75 x ±0.45 m."""
+    return rrb.VisualBounds2D(x_range=rg.get("scene_x", (-0.75, 0.75)), y_range=rg.get("scene_y", (-0.45, 0.45)))
 
 
 def _physics_column(w: float | None, rg: dict[str, tuple[float, float]]) -> rrb.Vertical:
@@ -804,7 +804,7 @@ def log_scene_static(rec: rr.RecordingStream, rail: tuple[float, float]) -> None
     strips = [[(rail[0], y), (rail[1], y)] for y in RAIL_Y.values()]
     rec.log("/scene/rails", rr.LineStrips2D(strips, colors=[GRAY, GRAY], radii=0.001), static=True)
     y = RAIL_Y["slave"]
-    rec.log("/scene/anchor", rr.LineStrips2D([[(0.0, y - 0.04), (0.0, y + 0.04)]], colors=[GRAY], radii=0.003),
+    rec.log("/scene/anchor", rr.LineStrips2D([[(0.0, y - 0.06), (0.0, y + 0.06)]], colors=[GRAY], radii=0.003),
             static=True)
 
 
