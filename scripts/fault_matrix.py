@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 from teleop.shared.runtime.procs import stop_process
+from teleop.shared.views.progress import counter, note
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "teleop.shared.cli"]
@@ -909,6 +910,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rerun", action="store_true",
                    help="with --only: run those rows again and keep the others from DIR/fault_matrix.json "
                         "(e.g. a row whose run the machine's load disturbed; see the notes)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn only when stderr is a terminal)")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     work = a.out / "runs"
@@ -933,9 +935,10 @@ def main(argv: list[str] | None = None) -> int:
             {"reference": ref, "rows": [{"label": lb, **x} for lb, x in out]}, indent=2, default=str) + "\n")
         return out
 
+    bar = counter(len(todo), "fault matrix", quiet=a.quiet, unit="row")  # rows, their count and an ETA
     for label, fn in todo:
         t1 = time.time()
-        print(f"[{time.time() - t0:6.0f} s] {label} ...", file=sys.stderr, flush=True)
+        note(f"[{time.time() - t0:6.0f} s] {label} ...")  # as print, and the bar stays on the last line
         try:
             r = fn()
         except Exception as e:  # noqa: BLE001 - one broken row must not cost the others
@@ -944,6 +947,8 @@ def main(argv: list[str] | None = None) -> int:
         r["wall_s"] = time.time() - t1
         rows.append((label, r))
         save()
+        bar.update(1)
+    bar.close()
     rows = save()
     text = table(rows)
     extra = notes(rows)

@@ -30,6 +30,7 @@ from teleop.shared.core.placement import (
     variant_radius,
 )
 from teleop.shared.core.scenario import builtin
+from teleop.shared.views.progress import progress
 
 # 0.25 steps, and one sample each way around 1 (the operator placement's stable band is that narrow)
 DELAY_RATIOS = np.array([0.5, 0.75, 0.95, 1.0, 1.05, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5])
@@ -53,21 +54,23 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--decompose", action="store_true")
     ap.add_argument("--skip-map", action="store_true", help="only the --decompose tables")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn only when stderr is a terminal)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     if not a.skip_map:
-        _map(out, a.jobs)
+        _map(out, a.jobs, a.quiet)
     if a.decompose:
         _decompose()
     return 0
 
 
-def _map(out: Path, jobs: int) -> None:
+def _map(out: Path, jobs: int, quiet: bool = False) -> None:
     pts = [(t, p, float(dr), float(mr)) for t in TUNINGS for p in PLACEMENTS for dr in DELAY_RATIOS for mr in MASS_RATIOS]
     t0 = time.perf_counter()
     with Pool(jobs) as pool:
-        rho = np.array(pool.map(_point, pts, chunksize=4))
+        rho = np.array(list(progress(pool.imap(_point, pts, chunksize=4), total=len(pts), desc="stability map",
+                                     quiet=quiet, unit="loop")))  # imap: in order, as map
     print(f"{len(pts)} closed loops in {time.perf_counter() - t0:.1f} s")
     with open(out / "stability_map.csv", "w", newline="") as f:
         w = csv.writer(f)

@@ -83,7 +83,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     grid = TuneGrid(*(tuple(v) if v is not None else getattr(d, k) for k, v in (
         ("R", args.R), ("Hp", args.Hp), ("Hw", args.Hw), ("Hu", args.Hu), ("delay_ratio", args.delay_ratio),
         ("mass_ratio", args.mass_ratio))))
-    doc = main(load(args.scenario), grid, args.out, args.workers, args.force)
+    doc = main(load(args.scenario), grid, args.out, args.workers, args.force, quiet=args.quiet)
     print(json.dumps({k: doc[k] for k in ("designs", "seconds", "designs_per_s", "workers", "cpu_seconds",
                                            "designs_per_cpu_s", "load_average_1min", "best_nominal", "best_robust",
                                            "paper_nominal")}, indent=2))
@@ -212,6 +212,7 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--doc", default=None, metavar="FILE.md",
                    help="also rewrite the tables of this markdown file (docs/comparison.md)")
     s.add_argument("--workers", type=int, default=0, help="processes (default: min(2, CPUs))")
+    s.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn only when stderr is a terminal)")
     s.set_defaults(func=_cmd_compare)
 
 
@@ -360,6 +361,7 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--force", default=None, help="named force profile (default: the scenario's)")
     s.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     s.add_argument("--out", type=Path, default=Path("out/tune"), help="folder of tune.csv, tune.png, tune.json")
+    s.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn only when stderr is a terminal)")
     s.set_defaults(func=_cmd_tune)
 
 
@@ -401,6 +403,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help="dgpc (clipped) against dgpc-qp (the limits over the horizon) on saturating profiles: "
                         "RMS, peak forces, time per step against the tick at 20 Hz and 1 kHz; JSON")
     s.add_argument("--quick", action="store_true", help="--qp: shorter runs (6 s at 1 kHz)")
+    s.add_argument("--quiet", action="store_true",
+                   help="--gaps, --scaling: no progress bar (it is drawn only when stderr is a terminal)")
     s.set_defaults(func=_cmd_bench)
 
 

@@ -119,7 +119,7 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "gaps", False):
         from .faultsweep import report
 
-        return report(args.scenario, args.out, args.step)
+        return report(args.scenario, args.out, args.step, quiet=getattr(args, "quiet", False))
     if getattr(args, "solvers", False):
         from .bench_solvers import run as run_solvers
 
@@ -145,7 +145,7 @@ def main(args: argparse.Namespace) -> int:
         from .bench_scaling import run as run_scaling
 
         print(json.dumps(run_scaling(tuple(args.periods), tuple(args.sessions), args.scaling_duration,
-                                     args.role_args.split()), indent=2))
+                                     args.role_args.split(), quiet=getattr(args, "quiet", False)), indent=2))
         return 0
     print(json.dumps(run(args.repeat), indent=2))
     return 0

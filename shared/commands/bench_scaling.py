@@ -165,17 +165,24 @@ def _digest(res: dict[str, Any]) -> dict[str, Any]:
 
 
 def run(periods: tuple[float, ...] = (0.05, 0.01, 0.001), sessions: tuple[int, ...] = (1, 4, 8),
-        duration: float = 20.0, extra: list[str] | None = None) -> dict[str, Any]:
+        duration: float = 20.0, extra: list[str] | None = None, quiet: bool = False) -> dict[str, Any]:
+    """One session at each period, then N concurrent 20 Hz sessions for each N; a bar counting the runs
+    (and their seconds) on a terminal unless ``quiet`` (shared/views/progress.py)."""
+    from ..views.progress import counter, note
+
     out: dict[str, Any] = {"load_average_at_start": os.getloadavg(), "cpus": os.cpu_count(),
                            "per_period": [], "per_sessions": []}
-    with tempfile.TemporaryDirectory(prefix="teleop-bench-scaling-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="teleop-bench-scaling-") as tmp, \
+            counter(len(periods) + len(sessions), "teleop bench --scaling", quiet=quiet, unit="run") as bar:
         root = Path(tmp)
         for Ts in periods:
             scen = "paper-1" if Ts == 0.05 else str(_scenario_toml(Ts, duration, root))
             out["per_period"].append(_digest(run_sessions(1, scen, duration, root / f"ts{Ts}", extra)))
-            print(json.dumps(out["per_period"][-1]), file=sys.stderr, flush=True)
+            note(json.dumps(out["per_period"][-1]))
+            bar.update(1)
         for n in sessions:
             out["per_sessions"].append(_digest(run_sessions(n, "paper-1", duration, root / f"n{n}", extra)))
-            print(json.dumps(out["per_sessions"][-1]), file=sys.stderr, flush=True)
+            note(json.dumps(out["per_sessions"][-1]))
+            bar.update(1)
     out["load_average_at_end"] = os.getloadavg()
     return out

@@ -141,12 +141,16 @@ def cases(names: tuple[str, ...], quick: bool) -> list[Case]:
             for p in q["plants"] for i in INPUTS]
 
 
-def run_matrix(names: tuple[str, ...], quick: bool, workers: int) -> list[dict]:
+def run_matrix(names: tuple[str, ...], quick: bool, workers: int, quiet: bool = False) -> list[dict]:
+    """Every case, in order; a bar counting cases on a terminal unless ``quiet`` (shared/views/progress.py)."""
+    from ..views.progress import progress
+
     todo = cases(names, quick)
     if workers <= 1:
-        return [run_case(c) for c in todo]
+        return [run_case(c) for c in progress(todo, desc="teleop compare", quiet=quiet, unit="case")]
     with ProcessPoolExecutor(workers) as pool:
-        return list(pool.map(run_case, todo, chunksize=4))
+        return list(progress(pool.map(run_case, todo, chunksize=4), total=len(todo), desc="teleop compare",
+                             quiet=quiet, unit="case"))
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
@@ -246,7 +250,7 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rows = run_matrix(names, args.quick, args.workers or min(2, os.cpu_count() or 1))
+    rows = run_matrix(names, args.quick, args.workers or min(2, os.cpu_count() or 1), quiet=getattr(args, "quiet", False))
     wall = time.perf_counter() - t0
     write_csv(rows, out / "compare.csv")
     figs = figures(rows, out)

@@ -49,16 +49,25 @@ def _one(job: tuple[Scenario, str, int, float]) -> dict[str, Any]:
             "holds": r.supervisor["slave"]["holds"], "op_holds": r.supervisor["operator"]["holds"]}
 
 
+def _starts(scen: Scenario, step_s: float) -> np.ndarray:
+    return np.arange(step_s, scen.duration - step_s / 2, step_s)
+
+
 def sweep(scen: Scenario, direction: str = "ms", gaps: tuple[int, ...] = GAPS, step_s: float = 0.5,
-          processes: int = 2) -> dict[str, Any]:
+          processes: int = 2, bar: Any = None) -> dict[str, Any]:
+    """Every gap length x start time in one direction; ``bar`` (shared/views/progress.counter) counts runs."""
     ref = simulate(scen, check=False, poles=False)
     u0 = float(np.max(np.abs(ref.traces["u_s"])))
     f0 = float(np.max(np.abs(ref.traces["F_e_felt"])))
     lo, hi = float(ref.traces["x_s"].min()), float(ref.traces["x_s"].max())
-    starts = np.arange(step_s, scen.duration - step_s / 2, step_s)
+    starts = _starts(scen, step_s)
     jobs = [(scen, direction, L, float(t0)) for L in gaps for t0 in starts]
+    rows = []
     with Pool(processes) as pool:
-        rows = pool.map(_one, jobs, chunksize=8)
+        for r in pool.imap(_one, jobs, chunksize=8):  # in order, as pool.map
+            rows.append(r)
+            if bar is not None:
+                bar.update(1)
     per_L = {}
     for L in gaps:
         rs = [r for r in rows if r["L"] == L]
@@ -80,13 +89,16 @@ def sweep(scen: Scenario, direction: str = "ms", gaps: tuple[int, ...] = GAPS, s
 
 
 def run(scenario: str = "paper-1", out: Path | None = None, step_s: float = 0.5,
-        gaps: tuple[int, ...] = GAPS, figure: bool = True) -> dict[str, Any]:
+        gaps: tuple[int, ...] = GAPS, figure: bool = True, quiet: bool = False) -> dict[str, Any]:
+    from ..views.progress import counter
+
     scen = load(scenario)
     before = replace(scen, supervisor=SupervisorConfig(enabled=False))
     doc: dict[str, Any] = {}
-    for direction in ("ms", "sm"):
-        doc[direction] = {"after": sweep(scen, direction, gaps, step_s),
-                          "before": sweep(before, direction, gaps, step_s)}
+    with counter(4 * len(gaps) * len(_starts(scen, step_s)), "teleop bench --gaps", quiet=quiet, unit="run") as bar:
+        for direction in ("ms", "sm"):
+            doc[direction] = {"after": sweep(scen, direction, gaps, step_s, bar=bar),
+                              "before": sweep(before, direction, gaps, step_s, bar=bar)}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "gap_sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
@@ -144,9 +156,9 @@ def main() -> int:
     return report(a.scenario, a.out, a.step)
 
 
-def report(scenario: str, out: Path, step: float) -> int:
+def report(scenario: str, out: Path, step: float, quiet: bool = False) -> int:
     """Run the sweep, print the table, write gap_sweep.json and gap_sweep.png; exit 1 if a bound fails."""
-    doc = run(scenario, out, step)
+    doc = run(scenario, out, step, quiet=quiet)
     for direction in ("ms", "sm"):
         for label in ("before", "after"):
             d = doc[direction][label]

@@ -331,9 +331,40 @@ class TuneResult:
         return self.designs / self.cpu_seconds
 
 
-def run(scen: Scenario, grid: TuneGrid, workers: int = 2, chunk: int = 400) -> TuneResult:
+def _run_jobs(jobs: list[tuple], sizes: list[int], workers: int, quiet: bool) -> list[dict[str, np.ndarray]]:
+    """The chunks, in order, over `workers` processes (1: in this process), with a bar counting designs
+    on a terminal (shared/views/progress.py)."""
+    from ..views.progress import counter
+
+    with counter(sum(sizes), "teleop tune", quiet=quiet, unit="design") as bar:
+        if workers <= 1:
+            outs = []
+            for j, n in zip(jobs, sizes, strict=True):
+                outs.append(_work(j))
+                bar.update(n)
+            return outs
+        # spawn: BLAS threads pinned to one per worker before numpy loads (two workers share 2 cores)
+        env = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+        os.environ.update(dict.fromkeys(env, "1"))
+        try:
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
+                outs = []
+                for out, n in zip(ex.map(_work, jobs), sizes, strict=True):  # in order, as each chunk ends
+                    outs.append(out)
+                    bar.update(n)
+                return outs
+        finally:
+            for k, v in env.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+
+def run(scen: Scenario, grid: TuneGrid, workers: int = 2, chunk: int = 400, quiet: bool = False) -> TuneResult:
     """Every design of the grid: tunings x delay ratios x mass ratios. Work units are chunks of one
-    delay ratio (one matrix size), spread over `workers` processes (1: in this process)."""
+    delay ratio (one matrix size), spread over `workers` processes (1: in this process); a progress bar
+    on a terminal unless `quiet`."""
     scen.validate()
     if scen.controller != "dgpc" or scen.dgpc.placement != "slave":
         raise ValueError(f"scenario {scen.name!r}: teleop tune maps the DGPC on placement = 'slave' "
@@ -350,21 +381,7 @@ def run(scen: Scenario, grid: TuneGrid, workers: int = 2, chunk: int = 400) -> T
         for part, G in zip(parts, gains, strict=True):
             jobs.append((scen, G, [p[1] for p in part], q))
             keys.append((q, part))
-    if workers > 1:
-        # spawn: BLAS threads pinned to one per worker before numpy loads (two workers share 2 cores)
-        env = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-        os.environ.update(dict.fromkeys(env, "1"))
-        try:
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
-                outs = list(ex.map(_work, jobs))
-        finally:
-            for k, v in env.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-    else:
-        outs = [_work(j) for j in jobs]
+    outs = _run_jobs(jobs, [len(part) for _, part in keys], workers, quiet)
     F_h = scen.force(np.arange(scen.steps) * scen.Ts)
     floors = {q: float(_rms(floor_error(scen, F_h, round(q * scen.dgpc.d)))) for q in grid.delay_ratio}
     floors1 = {q: float(_rms(floor_error(scen, F_h, round(q * scen.dgpc.d) + 1))) for q in grid.delay_ratio}
@@ -550,10 +567,11 @@ def report(res: TuneResult) -> dict:
             "best_nominal": b, "best_robust": best_robust(res.rows), "paper_nominal": nominal_paper}
 
 
-def main(scen: Scenario, grid: TuneGrid, out: Path, workers: int, force: str | None = None) -> dict:
+def main(scen: Scenario, grid: TuneGrid, out: Path, workers: int, force: str | None = None,
+         quiet: bool = False) -> dict:
     if force is not None:
         scen = replace(scen, force=ForceProfile.named(force))
-    res = run(scen, grid, workers)
+    res = run(scen, grid, workers, quiet=quiet)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(res.rows, out / "tune.csv")
     doc = report(res)
