@@ -58,6 +58,14 @@ def test_blueprint_builds() -> None:
     assert isinstance(rl.blueprint(window_s=10.0), rrb.Blueprint)
 
 
+def test_the_scene_bounds_are_in_the_blueprint_as_sent(tmp_path: Path) -> None:
+    rec = rl.open_recording("bounds", save=tmp_path / "b.rrd", send_blueprint=False)
+    rec.send_blueprint(rl.blueprint(ranges={"scene_x": (-0.94, 1.25), "scene_y": (-0.45, 0.45)}))
+    rec.send_blueprint(rl.blueprint(ranges={"scene_x": (-0.94, 2.5), "scene_y": (-0.45, 0.45)}))  # widened live
+    _close(rec)
+    assert rl.read_scene_bounds(tmp_path / "b.rrd") == [((-0.94, 1.25), (-0.45, 0.45)), ((-0.94, 2.5), (-0.45, 0.45))]
+
+
 def _logged_rows(n: int) -> list[dict[str, float | None]]:
     rows: list[dict[str, float | None]] = []
     for k in range(n):
