@@ -472,7 +472,9 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-WORKSPACE_SIM_STEPS = 4000  # steps of `teleop sim` run at the start for the scene's bounds (at most ~1.5 s here)
+# steps of `teleop sim` (no poles) run at the start for the scene's bounds: paper-1's 800 in 0.11 s, 20 s of
+# paper-1-1khz in 1.7 s on the loaded 2-core machine, beside the slave's own start (docs/rerun.md "Scene")
+WORKSPACE_SIM_STEPS = 20_000
 
 
 def scenario_workspace(scen: Any) -> Workspace:
@@ -485,7 +487,7 @@ def scenario_workspace(scen: Any) -> Workspace:
 
     try:
         n = min(scen.steps, WORKSPACE_SIM_STEPS)
-        tr = simulate(replace(scen, duration=n * scen.Ts), check=False).traces
+        tr = simulate(replace(scen, duration=n * scen.Ts), check=False, poles=False).traces
         xs = np.concatenate([np.asarray(tr[k], dtype=float) for k in ("x_m", "x_s", "x_m_pred") if k in tr])
         xs = xs[np.isfinite(xs)]
         if len(xs):
