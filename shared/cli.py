@@ -83,7 +83,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     grid = TuneGrid(*(tuple(v) if v is not None else getattr(d, k) for k, v in (
         ("R", args.R), ("Hp", args.Hp), ("Hw", args.Hw), ("Hu", args.Hu), ("delay_ratio", args.delay_ratio),
         ("mass_ratio", args.mass_ratio))))
-    doc = main(load(args.scenario), grid, args.out, args.workers, args.force)
+    doc = main(load(args.scenario), grid, args.out, args.workers, args.force, quiet=args.quiet)
     print(json.dumps({k: doc[k] for k in ("designs", "seconds", "designs_per_s", "workers", "cpu_seconds",
                                            "designs_per_cpu_s", "load_average_1min", "best_nominal", "best_robust",
                                            "paper_nominal")}, indent=2))
@@ -212,6 +212,7 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--doc", default=None, metavar="FILE.md",
                    help="also rewrite the tables of this markdown file (docs/comparison.md)")
     s.add_argument("--workers", type=int, default=0, help="processes (default: min(2, CPUs))")
+    s.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn only when stderr is a terminal)")
     s.set_defaults(func=_cmd_compare)
 
 
@@ -360,6 +361,7 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--force", default=None, help="named force profile (default: the scenario's)")
     s.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     s.add_argument("--out", type=Path, default=Path("out/tune"), help="folder of tune.csv, tune.png, tune.json")
+    s.add_argument("--quiet", action="store_true", help="no progress bar (it is drawn only when stderr is a terminal)")
     s.set_defaults(func=_cmd_tune)
 
 
@@ -409,6 +411,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help="--soak: minutes of paper-1 at 20 Hz (default 60); lan-1khz runs --khz-minutes")
     s.add_argument("--khz-minutes", type=float, default=None, help="--soak: minutes of lan-1khz (default minutes / 6)")
     s.add_argument("--soak-out", type=Path, default=Path("out/soak"), help="--soak: its runs and samples")
+    s.add_argument("--quiet", action="store_true",
+                   help="--gaps, --scaling: no progress bar (it is drawn only when stderr is a terminal)")
     s.set_defaults(func=_cmd_bench)
 
 

@@ -104,8 +104,11 @@ class TrackingMatcher:
 
 # ------------------------------------------------------------------------------ scene geometry
 
-RAIL_Y = {"master": 0.12, "slave": -0.12}  # m: the two rails, drawn one above the other
-BOX = (0.03, 0.05)  # m: width, height of the handle and the tool
+# m: the two rails. Rerun's 2D view has y pointing DOWN (image convention), so the master's rail at
+# y < 0 is the top one on screen and the slave's at y > 0 the bottom one, as the panel title says.
+RAIL_Y = {"master": -0.2, "slave": 0.2}
+SCENE_Y = (-0.45, 0.45)  # m: the scene's fixed vertical bounds (both rails, boxes, arrows and labels)
+BOX = (0.06, 0.09)  # m: width, height of the handle and the tool
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,40 @@ class SceneScale:
     def for_forces(cls, F_max_N: float, rail_m: float = 0.5) -> SceneScale:
         # the largest operator force draws as 0.15 m: visible, never longer than the rails are apart
         return cls(0.15 / F_max_N if F_max_N > 0 else 0.05, rail_m)
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """The scene's fixed visual bounds in metres (docs/rerun.md "Scene"): x from the range the
+    scenario's motion reaches (x_m, x_s, x̂_m of ``teleop sim``) and the spring's anchor at 0, plus a
+    margin for the box labels; y the two rails (SCENE_Y)."""
+
+    x: tuple[float, float]
+    y: tuple[float, float] = SCENE_Y
+
+    MARGIN_M = 0.25  # m each side: the half-box and the label "master +0.000 m" stay inside the frame
+
+    @classmethod
+    def around(cls, lo: float, hi: float) -> Workspace:
+        lo, hi = min(lo, 0.0), max(hi, 0.0)  # the anchor at x = 0 is always in view
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            lo, hi = -0.5, 0.5
+        return cls((lo - cls.MARGIN_M, hi + cls.MARGIN_M))
+
+    def holds(self, x: float) -> bool:
+        """Whether a device at x is in view with its label (the margin kept)."""
+        return self.x[0] + 0.5 * self.MARGIN_M <= x <= self.x[1] - 0.5 * self.MARGIN_M
+
+    def grown(self, x: float) -> Workspace:
+        """The bounds grown to hold x (the motion left the scenario's range: a live run's override)."""
+        lo, hi = self.x[0] + self.MARGIN_M, self.x[1] - self.MARGIN_M
+        span = max(hi - lo, 0.2)
+        return Workspace.around(min(lo, x - 0.25 * span), max(hi, x + 0.25 * span))
+
+    @property
+    def rail(self) -> tuple[float, float]:
+        """The rails' extent: the workspace less half the margin at each end."""
+        return (self.x[0] + 0.5 * self.MARGIN_M, self.x[1] - 0.5 * self.MARGIN_M)
 
 
 def spring(x_tool: float, y: float, coils: int = 8, amp: float = 0.015) -> np.ndarray:
@@ -151,7 +188,7 @@ def scene_items(m: dict[str, float], s: dict[str, float], sc: SceneScale) -> dic
 
     x_m, x_s = fin(m, "x_m"), fin(s, "x_s")
     if x_m is not None:
-        out["master"] = {"kind": "box", "center": (x_m, ym), "size": (w, h), "label": f"master x_m {x_m:+.3f} m"}
+        out["master"] = {"kind": "box", "center": (x_m, ym), "size": (w, h), "label": f"master {x_m:+.3f} m"}
         arrows = []
         for name, key, dy in (("F_h", "F_h", 0.012), ("F_e felt", "F_e_felt", -0.012)):
             F = fin(m, key)
@@ -159,7 +196,7 @@ def scene_items(m: dict[str, float], s: dict[str, float], sc: SceneScale) -> dic
                 arrows.append(((x_m, ym + h / 2 + 0.01 + dy), (F * sc.m_per_N, 0.0), f"{name} {F:+.2f} N"))
         out["master_forces"] = {"kind": "arrows", "arrows": arrows}
     if x_s is not None:
-        out["slave"] = {"kind": "box", "center": (x_s, ys), "size": (w, h), "label": f"slave x_s {x_s:+.3f} m"}
+        out["slave"] = {"kind": "box", "center": (x_s, ys), "size": (w, h), "label": f"slave {x_s:+.3f} m"}
         F_e = fin(s, "F_e")
         if F_e is not None:
             out["environment"] = {"kind": "strip", "points": spring(x_s, ys), "F_e": F_e}
