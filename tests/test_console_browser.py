@@ -54,7 +54,7 @@ def _drive(page) -> dict:
         cdp.send("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x_px(_path(t)), "y": y, "button": "left",
                                               "buttons": 1, "timestamp": now})
         i += 1
-        if not slid and t > DRIVE_S / 2:  # the ms delay from 0.9 s down to 0.5 s (within h: no sample late)
+        if not slid and t > DRIVE_S / 2:  # the ms delay from 0.75 s down to 0.5 s (within h: no sample late)
             page.eval_on_selector("#net-ms-delay_s", "e => { e.value = '0.5'; e.dispatchEvent(new Event('change')) }")
             slid = True
         if i % 8 == 0:
@@ -71,10 +71,11 @@ def test_a_person_drives_the_master_from_the_page(tmp_path: Path) -> None:
 
     out = tmp_path / "run"
     name = f"console{os.getpid()}"
-    # the network 0.9 s each way under the 1 s playout: 150 ms of slack, so a browser drawing in software
-    # on two busy cores cannot make a sample late (a late sample is a fault the offline replay cannot know)
+    # the network 0.75 s each way under the 1 s playout: 250 ms of slack, so a browser drawing in software
+    # on two cores cannot make a sample late (a late sample is a fault the offline replay cannot know;
+    # the suite's run saw 3 late with 150 ms, in a 270 ms stall)
     net = tmp_path / "net.toml"
-    net.write_text("[ms]\ndelay_s = 0.9\n[sm]\ndelay_s = 0.9\n")
+    net.write_text("[ms]\ndelay_s = 0.75\n[sm]\ndelay_s = 0.75\n")
     with _xvfb() as display:
         env = dict(os.environ, DISPLAY=display, PYTHONUNBUFFERED="1")
         p = subprocess.Popen([sys.executable, "-m", "teleop.shared.cli", "run", "--scenario", "paper-1", "--console",

@@ -54,7 +54,8 @@ class CouplingConfig:
     grasp_s: float = 0.15    # s: the grasp level's rise
     fade_s: float = 0.5      # s: the grasp level's fall after a let-go
     stale_s: float = 1.5     # s: no hand sample for this long is a let-go (a background tab sends ~1 Hz)
-    lead_max_s: float = 0.06  # s: no new position for longer is a hand at rest (a 60 Hz page: 17 ms apart)
+    lead_max_s: float = 0.15  # s: no new position for longer is a hand at rest (a 60 Hz page: 17 ms apart;
+    # a browser starved of CPU stalls 100-300 ms, and a shorter horizon then makes the hand jerk)
     fit_s: float = 0.25      # s: the positions the hand's line is fitted through
     v_max: float = 3.0       # m/s: the hand velocity's clamp
     rail_min: float = -1.5   # m: the hand and the handle live on [rail_min, rail_max]
