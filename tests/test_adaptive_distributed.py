@@ -43,17 +43,21 @@ def test_distributed_step_up_equals_offline(tmp_path):
     clean = differs.size == 0  # else a stall's late samples are real delays to the delay managers: they may act
     for doc, own in ((sl, "h_ms"), (op, "h_sm")):
         changes = [e for e in doc["events"] if e["kind"] == "h_changed"]
-        assert changes[-1]["detail"].startswith(f"{own} ") and " -> 0.8 s (d " in changes[-1]["detail"]
+        assert changes and changes[-1]["detail"].startswith(f"{own} ")
         if clean:
             assert len(changes) == 1 and changes[0]["detail"].startswith(f"{own} 0.05 s -> 0.8 s (d 1 -> 16)")
+            assert doc["adaptive"]["h_own_s"] == doc["adaptive"]["h_back_s"] == 0.8
+        else:  # a stall's delays raised h too (seen: 0.9 s after an 850 ms stall at 2.5 s), lowered slowly since:
+            # whatever it went through, it ends covering the step's 0.765 s (d + 1 periods) and both ends agree
+            for h in (doc["adaptive"]["h_own_s"], doc["adaptive"]["h_back_s"]):
+                assert 0.765 <= h + 0.05 and h <= 1.5
         assert doc["adaptive"]["late_changes"] == 0  # every h_change reached the other end before its tick
-        assert doc["adaptive"]["h_own_s"] == doc["adaptive"]["h_back_s"] == 0.8
         assert not doc["ctl_rejected"].get("bad_h_change") and not doc["ctl_rejected"].get("not_this_run")
     assert sl["adaptive"]["designs"] == 40 and sl["adaptive"]["design_ms_total"] > 0  # d = 1 .. 40, timed
     print(f"\nslave: 40 designs in {sl['adaptive']['design_ms_total']:.0f} ms (largest "
           f"{sl['adaptive']['design_ms_max']:.1f} ms); same-faults difference {s['max_abs_diff_vs_sim_same_faults_m']}")
-    assert sl["master_in"]["retaken"] > 0 and op["feedback"]["retaken"] > 0  # the raise rewound onto the gap's late copies
     holds = [e for e in sl["events"] if e["kind"] == "hold_entered"]
-    assert any(e["detail"].startswith("link_lost") and 200 <= e["n"] <= 210 for e in holds)  # the step's gap
-    if clean:
+    if clean:  # (after a stall h may already be above the step when it comes: no gap to ride out, or a later one)
+        assert sl["master_in"]["retaken"] > 0 and op["feedback"]["retaken"] > 0  # the raise rewound onto the gap's late copies
+        assert any(e["detail"].startswith("link_lost") and 200 <= e["n"] <= 210 for e in holds)  # the step's gap
         assert len(holds) == 1  # ... and nothing else: no hold for h too low

@@ -523,6 +523,7 @@ def _cpu_s() -> float:
 # steps of `teleop sim` (no poles) run at the start for the scene's bounds: paper-1's 800 in 0.11 s, 20 s of
 # paper-1-1khz in 1.7 s on the loaded 2-core machine, beside the slave's own start (docs/rerun.md "Scene")
 WORKSPACE_SIM_STEPS = 20_000
+WORKSPACE_SIM_S = 60.0
 
 
 def scenario_workspace(scen: Any) -> Workspace:
@@ -534,7 +535,9 @@ def scenario_workspace(scen: Any) -> Workspace:
     from ..core.sim import simulate
 
     try:
-        n = min(scen.steps, WORKSPACE_SIM_STEPS)
+        # at most a minute of the scenario: a console run's hour of dgpc-qp would cost the monitor 8 s of CPU
+        # at the run's start, beside the loops and a browser on two cores
+        n = min(scen.steps, WORKSPACE_SIM_STEPS, round(WORKSPACE_SIM_S / scen.Ts))
         tr = simulate(replace(scen, duration=n * scen.Ts), check=False, poles=False).traces
         xs = np.concatenate([np.asarray(tr[k], dtype=float) for k in ("x_m", "x_s", "x_m_pred") if k in tr])
         xs = xs[np.isfinite(xs)]
