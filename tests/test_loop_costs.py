@@ -103,7 +103,7 @@ def test_the_channel_wakes_its_forwarder_only_when_the_earliest_release_moves() 
     from teleop.shared.core.protocol import Decoder
 
     d = Direction.__new__(Direction)
-    d.Ts, d.cap, d._n, d.pending_max = 0.001, 4096, 0, 0
+    d.Ts, d.cap, d._n, d.pending_max, d.max_k = 0.001, 4096, 0, 0, 0
     d.heap, d.refused = [], {"future_t_send": 0, "pending_full": 0}
     d.dropped_k, d.duplicated_k = deque(maxlen=10), deque(maxlen=10)
     d.decoder = Decoder()
