@@ -101,10 +101,11 @@ def _series(rows: list[dict], get: Any) -> dict[str, Any] | None:
     return out
 
 
-def summarise(rows: list[dict]) -> dict[str, Any]:
+def summarise(rows: list[dict], until: float | None = None) -> dict[str, Any]:
     """Per process and field, per result file: first, last, max, slope per minute, range after SETTLE_S,
-    over the run phase (the summary phase: run_rss_mb_while_summarising)."""
-    rows = [r for r in rows if r.get("phase", "run") == "run"]
+    over the run phase (the summary phase: run_rss_mb_while_summarising). until: the run's duration; later
+    samples are its end (teleop run stopping its children: threads for that, measured +3), not the run."""
+    rows = [r for r in rows if r.get("phase", "run") == "run" and (until is None or r["t"] <= until)]
     procs = sorted({p for r in rows for p in r["procs"]})
     out: dict[str, Any] = {"procs": {}, "files_mb": {}, "samples": len(rows)}
     for p in procs:
@@ -170,7 +171,7 @@ def soak_case(out: Path, scenario: str, minutes: float, loss: float = 0.1, outag
         p.wait()
         log.close()
     res = {"scenario": scenario, "minutes": minutes, "loss": loss, "outage_every_s": outage_every_s,
-           "outage_s": outage_s, "exit": p.returncode, "wall_s": time.monotonic() - t0, **summarise(rows),
+           "outage_s": outage_s, "exit": p.returncode, "wall_s": time.monotonic() - t0, **summarise(rows, duration),
            "run_rss_mb_while_summarising": summary_rss or None, "results": _readable(out / "run")}
     (out / "soak.json").write_text(json.dumps({"result": res, "rows": rows}, indent=1))
     return res
