@@ -316,16 +316,11 @@ def test_hardened_router_config_is_the_router_config_plus_rate_limits():
     assert '"samples-in"' in body[start:end] and '"control-in"' in base
 
 
-def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
-    """The router with deploy/zenoh/mtls/router-hardened.json5: a channel certificate (allowed to put
-    on */rx) puts on ms/rx every millisecond for a second; the slave certificate's subscriber gets at
-    most the 200 Hz cap. Zenoh keeps that budget per rule and per client connection: a second,
-    genuine channel session putting on the same key every 50 ms meanwhile loses nothing (issue 23:
-    the flood does not starve it; deploy/README.md section 5)."""
-    import threading
-
+def _mtls_sessions(tmp_path, router: str):
+    """Certificates from make-certs.sh, and the SessionOptions of a role and of the router (config
+    deploy/zenoh/mtls/ROUTER) on one fresh loopback TLS endpoint."""
     from teleop.shared.commands.orchestrate import free_port
-    from teleop.shared.runtime.session import SessionOptions, open_session
+    from teleop.shared.runtime.session import SessionOptions
 
     certs = tmp_path / "certs"
     subprocess.run(["bash", str(DEPLOY / "certs" / "make-certs.sh"), str(certs)], check=True, capture_output=True)
@@ -336,8 +331,21 @@ def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
         return SessionOptions(config_file=mtls / f"{role}.json5", connect=[ep], tls_ca=certs / "ca.pem",
                               tls_cert=certs / f"{role}.pem", tls_key=certs / f"{role}-key.pem")
 
-    ropts = SessionOptions(config_file=mtls / "router-hardened.json5", listen=[ep], tls_ca=certs / "ca.pem",
-                           tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
+    return opts, SessionOptions(config_file=mtls / router, listen=[ep], tls_ca=certs / "ca.pem",
+                                tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
+
+
+def test_a_valid_channel_certificate_cannot_flood_the_slave(tmp_path):
+    """The router with deploy/zenoh/mtls/router-hardened.json5: a channel certificate (allowed to put
+    on */rx) puts on ms/rx every millisecond for a second; the slave certificate's subscriber gets at
+    most the 200 Hz cap. Zenoh keeps that budget per rule and per client connection: a second,
+    genuine channel session putting on the same key every 50 ms meanwhile loses nothing (issue 23:
+    the flood does not starve it; deploy/README.md section 5)."""
+    import threading
+
+    from teleop.shared.runtime.session import open_session
+
+    opts, ropts = _mtls_sessions(tmp_path, "router-hardened.json5")
     got = [0]
     genuine: list[bytes] = []
     lock = threading.Lock()
@@ -380,20 +388,9 @@ def test_the_default_router_config_caps_ctl_and_status_floods_and_not_a_genuine_
     status at 100 Hz (every 10 ticks at Ts = 1 ms, what a genuine 1 kHz slave sends) all passes."""
     import threading
 
-    from teleop.shared.commands.orchestrate import free_port
-    from teleop.shared.runtime.session import SessionOptions, open_session
+    from teleop.shared.runtime.session import open_session
 
-    certs = tmp_path / "certs"
-    subprocess.run(["bash", str(DEPLOY / "certs" / "make-certs.sh"), str(certs)], check=True, capture_output=True)
-    ep = f"tls/127.0.0.1:{free_port()}"
-    mtls = DEPLOY / "zenoh" / "mtls"
-
-    def opts(role: str) -> SessionOptions:
-        return SessionOptions(config_file=mtls / f"{role}.json5", connect=[ep], tls_ca=certs / "ca.pem",
-                              tls_cert=certs / f"{role}.pem", tls_key=certs / f"{role}-key.pem")
-
-    ropts = SessionOptions(config_file=mtls / "router.json5", listen=[ep], tls_ca=certs / "ca.pem",
-                           tls_cert=certs / "router.pem", tls_key=certs / "router-key.pem")
+    opts, ropts = _mtls_sessions(tmp_path, "router.json5")
     got = {"ctl": 0, "status": 0}
     lock = threading.Lock()
 
